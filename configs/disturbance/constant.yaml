@@ -1,0 +1,2 @@
+name: constant
+d: 5.0     # Table II: 5 r/min/s

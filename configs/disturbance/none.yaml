@@ -1,0 +1,2 @@
+name: none
+d: 0.0

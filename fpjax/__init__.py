@@ -1,0 +1,33 @@
+"""fpjax: batched simulation of predictor-based controllers for LTI plants with input delay.
+
+float64 is switched on here, before any array exists (set ``FPJAX_X64=0`` in the environment to
+leave JAX's float32 default alone). float32 runs stay possible with x64 on: pass float32 leaves
+(``fpjax.cast(params, jnp.float32)``) and every derived array follows their dtype.
+"""
+import os as _os
+
+import jax as _jax
+
+if _os.environ.get("FPJAX_X64", "1") != "0":
+    _jax.config.update("jax_enable_x64", True)
+
+from fpjax.types import cast  # noqa: E402
+from fpjax.delay import delay_line, split_delay  # noqa: E402
+from fpjax.reference import RefParams, reference, steps_reference, sine_reference  # noqa: E402
+from fpjax.plant import PlantParams, lti_plant  # noqa: E402
+from fpjax.observer import ObserverParams, disturbance_predictor, observer_gains  # noqa: E402
+from fpjax.predictor import ModelParams, predictor  # noqa: E402
+from fpjax.controller import PIParams, pi_controller, double_pole_gains  # noqa: E402
+from fpjax.closed_loop import SCHEMES, Params, closed_loop  # noqa: E402
+from fpjax.simulate import Metrics, METRIC_NAMES, simulate, batch_simulator  # noqa: E402
+from fpjax.validate import FpjaxInputError, check_params  # noqa: E402
+from fpjax import presets  # noqa: E402
+
+__all__ = [
+    "cast", "delay_line", "split_delay", "RefParams", "reference", "steps_reference",
+    "sine_reference", "PlantParams", "lti_plant", "ObserverParams", "disturbance_predictor",
+    "observer_gains", "ModelParams", "predictor", "PIParams", "pi_controller",
+    "double_pole_gains", "SCHEMES", "Params", "closed_loop", "Metrics", "METRIC_NAMES",
+    "simulate", "batch_simulator", "FpjaxInputError", "check_params", "presets",
+]
+__version__ = "0.1.0"

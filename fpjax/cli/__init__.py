@@ -1,0 +1,1 @@
+"""Hydra command-line layer. Nothing in fpjax's numerical core imports Hydra; only this package."""

@@ -1,0 +1,118 @@
+"""Config → numerical core, shared by every CLI (sim, sweep, tune). The only Hydra-aware glue.
+
+``scenario_values(cfg)`` maps a composed config to the core's knob values
+(:mod:`fpjax.scenarios`); ``loop_from_cfg`` builds the closed-loop structure; ``check_cfg``
+rejects bad input with a message naming the setting, before anything compiles.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from typing import Any
+
+import jax.numpy as jnp
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from fpjax.closed_loop import SCHEMES, closed_loop
+from fpjax.observer import GAIN_RULES
+from fpjax.validate import FpjaxInputError, capacity_for
+
+DTYPES = {"float64": jnp.float64, "float32": jnp.float32}
+
+
+def _num(cfg_value):
+    if isinstance(cfg_value, (ListConfig, list, tuple)):
+        return [float(v) for v in cfg_value]
+    return float(cfg_value)
+
+
+def scenario_values(cfg: DictConfig, controller: DictConfig | None = None) -> dict:
+    """Knob values (see :data:`fpjax.scenarios.KNOBS`) of the scalar-plant scenario in ``cfg``."""
+    pl = cfg.plant
+    ct = cfg.controller if controller is None else controller
+    ref = cfg.reference
+    v = {
+        "plant.a": _num(pl.a), "plant.b": _num(pl.b), "plant.da_rel": _num(pl.da_rel),
+        "plant.db_rel": _num(pl.db_rel), "plant.h": _num(pl.h), "plant.x0": _num(pl.x0),
+        "plant.u_hist": _num(pl.get("u_hist", 0.0)), "disturbance.d": _num(cfg.disturbance.d),
+        "controller.h": _num(ct.h), "controller.lam": _num(ct.lam), "controller.p0": _num(ct.p0),
+        "reference.levels": _num(ref.levels), "reference.times": _num(ref.times),
+        "reference.amp": _num(ref.amp), "reference.omega": _num(ref.omega),
+        "reference.phase": _num(ref.phase), "sim.bound": _num(cfg.sim.bound),
+        "sim.tail_fraction": _num(cfg.sim.tail_fraction),
+    }
+    if ct.kp is not None:
+        v["controller.kp"] = _num(ct.kp)
+    if ct.ki is not None:
+        v["controller.ki"] = _num(ct.ki)
+    if varying_delay(cfg):
+        dl = pl.delay
+        v.update({"plant.delay.amp": _num(dl.amp), "plant.delay.period": _num(dl.period),
+                  "plant.delay.phase": _num(dl.phase), "plant.delay.jitter": _num(dl.jitter),
+                  "plant.delay.seed": int(dl.seed)})
+    return v
+
+
+def varying_delay(cfg: DictConfig) -> bool:
+    dl = cfg.plant.get("delay", None)
+    return bool(dl is not None and dl.get("varying", False))
+
+
+def capacity(cfg: DictConfig) -> int:
+    return capacity_for(float(cfg.h_max), float(cfg.dt))
+
+
+def loop_from_cfg(cfg: DictConfig, scheme: str, controller: DictConfig | None = None):
+    """The closed-loop structure for ``scheme`` (a name in :data:`fpjax.SCHEMES`)."""
+    ct = cfg.controller if controller is None else controller
+    return closed_loop(scheme, n=1, m=1, dt=float(cfg.dt), capacity=capacity(cfg), r=int(ct.r),
+                       gain_rule=str(ct.gain_rule), varying_delay=varying_delay(cfg))
+
+
+def dtype_of(cfg: DictConfig):
+    name = str(cfg.get("dtype", "float64"))
+    if name not in DTYPES:
+        raise FpjaxInputError(f"dtype={name} is not supported; use dtype=float64 or dtype=float32")
+    return DTYPES[name]
+
+
+def check_cfg(cfg: DictConfig, schemes: list[str]) -> None:
+    """Reject bad settings before compiling; messages name the key and the fix."""
+    for s in schemes:
+        if s not in SCHEMES:
+            raise FpjaxInputError(
+                f"unknown controller {s!r}: choose controller=<name> (or compare=[...]) from "
+                f"{sorted(SCHEMES)}")
+    dt, T = cfg.dt, cfg.T
+    for key, val in (("dt", dt), ("T", T), ("h_max", cfg.h_max)):
+        try:
+            ok = math.isfinite(float(val)) and float(val) > 0
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise FpjaxInputError(f"{key} must be a finite number > 0, got {val!r}: set e.g. "
+                                  f"{key}={ {'dt': 0.001, 'T': 100, 'h_max': 2.0}[key] }")
+    if float(T) < float(dt):
+        raise FpjaxInputError(f"T={T} is shorter than one step dt={dt}: raise T")
+    if cfg.plant.get("kind", "scalar") != "scalar":
+        return
+    ct = cfg.controller
+    if str(ct.gain_rule) not in GAIN_RULES:
+        raise FpjaxInputError(f"controller.gain_rule={ct.gain_rule} is unknown; use one of "
+                              f"{GAIN_RULES}")
+    if int(ct.r) < 0:
+        raise FpjaxInputError(f"controller.r={ct.r} must be >= 0 (observer order)")
+    rec = int(cfg.get("record_every", 0))
+    if rec < 0:
+        raise FpjaxInputError(f"record_every={rec} must be >= 0 (0 records nothing)")
+
+
+def fail(err: Exception) -> None:
+    """Print a user error and exit with status 2 (no traceback)."""
+    print(f"fpjax: error: {err}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def to_plain(cfg: Any):
+    return OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, (DictConfig, ListConfig)) \
+        else cfg

@@ -1,0 +1,165 @@
+"""The closed loop: measurement → predictor → PI controller → delay line → exact plant step.
+
+``closed_loop(scheme, ...)`` composes the components into one ``init``/``step`` pair over a
+:class:`Params` pytree. The controller's model (A, B, ĥ) and the plant's truth (A+ΔA, B+ΔB, h)
+are separate leaves, so model–plant mismatch (delay mismatch included) is just data.
+
+Schemes (:data:`SCHEMES`): ``"pi"`` (no prediction), ``"fsa"`` (PI on the standard prediction),
+``"lechappe"`` ([4], Table I), ``"du"`` ([6], Table I) and ``"proposed"`` (the seed, eq. 16-17).
+"""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from fpjax.controller import PIInputs, PIParams, pi_controller
+from fpjax.observer import ObserverParams
+from fpjax.plant import PlantParams, lti_plant
+from fpjax.predictor import ModelParams, predictor
+from fpjax.reference import RefParams, reference
+from fpjax.types import pinv_left
+
+
+class Scheme(NamedTuple):
+    predictor: str
+    preview: bool
+    feedforward: str
+    compensate_disturbance: bool
+    description: str
+
+
+SCHEMES = {
+    "pi": Scheme("none", False, "static", False, "PI on x - x_r(t), no prediction"),
+    "fsa": Scheme("standard", False, "static", False,
+                  "PI on the standard (Manitius-Olbrot/Artstein) prediction x_p - x_r(t)"),
+    "lechappe": Scheme("lechappe", False, "static", False,
+                       "[4] Léchappé et al.: PI on X_p - x_r(t), u_r = -B⁺A x_r"),
+    "du": Scheme("du", False, "current", True,
+                 "[6] Du et al.: PI on X_p3 - x_r(t), u_r = B⁺(x_r' - A x_r) - B⁺ d̂1(t+h)"),
+    "proposed": Scheme("sanz", True, "preview", True,
+                       "Lee & Son: PI on X_p2 - x_r(t+h), u_r at t+h, - B⁺ d̂1(t+h)"),
+}
+
+
+class DelayProfile(NamedTuple):
+    """Time variation of the plant's true delay (``varying_delay=True`` only):
+    ``h_k = h + amp sin(2π t/period + phase) + jitter · U_k``, ``U_k ~ U(-1, 1)`` drawn from
+    ``fold_in(key, k)`` (reproducible from the scenario's key), clipped to ``[0, h_max]``."""
+
+    amp: jnp.ndarray
+    period: jnp.ndarray
+    phase: jnp.ndarray
+    jitter: jnp.ndarray
+    key: jnp.ndarray  # uint32 (2,)
+
+
+class Params(NamedTuple):
+    """Every number of one scenario. A sweep stacks these leaves and vmaps."""
+
+    plant: PlantParams
+    model: ModelParams
+    gains: PIParams
+    observer: ObserverParams
+    reference: RefParams
+    bound: jnp.ndarray  # () divergence bound on max |x|
+    tail_fraction: jnp.ndarray  # () tail window for the *_tail metrics (1/3)
+    delay_profile: DelayProfile | tuple = ()
+
+
+class Discretised(NamedTuple):
+    params: Params
+    plant: object
+    pred: object
+    Bp: jnp.ndarray
+
+
+class LoopState(NamedTuple):
+    plant: object
+    pred: object
+    integ: jnp.ndarray
+    u_prev: jnp.ndarray
+
+
+class StepOut(NamedTuple):
+    t: jnp.ndarray
+    x: jnp.ndarray  # x(t_k)
+    u: jnp.ndarray  # u_k
+    X: jnp.ndarray  # the prediction the controller uses
+    P: jnp.ndarray  # the uncorrected prediction (x_p or X_p2)
+    dhat: jnp.ndarray  # d̂1(t_k + ĥ)
+    d1: jnp.ndarray  # true lumped disturbance d1(t_k) = ΔA x + ΔB u(t_k - h) + d
+    x_r: jnp.ndarray  # x_r(t_k)
+    x_r_ahead: jnp.ndarray  # x_r(t_k + ĥ)
+    x_r_delayed: jnp.ndarray  # x_r(t_k - h)
+    h: jnp.ndarray  # true delay in force at t_k
+    x_next: jnp.ndarray
+
+
+class ClosedLoop(NamedTuple):
+    scheme: str
+    n: int
+    m: int
+    dt: float
+    capacity: int
+    r: int
+    varying_delay: bool
+    discretise: Callable
+    init: Callable
+    step: Callable
+
+
+def closed_loop(scheme: str, *, n: int, m: int, dt: float, capacity: int, r: int = 2,
+                gain_rule: str = "binomial", resync_every: int | None = None,
+                varying_delay: bool = False) -> ClosedLoop:
+    """Factory (structure only: scheme name, dimensions, step, delay-buffer capacity, observer
+    order and gain rule). ``discretise(params)`` computes every matrix exponential once per
+    scenario; ``init(disc) -> state``; ``step(disc, state, (k, t)) -> (state, StepOut)``."""
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown controller {scheme!r}; choose one of {sorted(SCHEMES)}")
+    sch = SCHEMES[scheme]
+    plant = lti_plant(n, m, dt, capacity, varying_delay)
+    pred = predictor(sch.predictor, n, m, dt, capacity, r=r, gain_rule=gain_rule,
+                     resync_every=resync_every)
+    ctrl = pi_controller(dt, preview=sch.preview, feedforward=sch.feedforward,
+                         compensate_disturbance=sch.compensate_disturbance)
+    h_max = (capacity - 2) * dt
+
+    def discretise(p: Params) -> Discretised:
+        pp = p.plant
+        return Discretised(p, plant.discretise(pp),
+                           pred.discretise(p.model, p.observer, pp.u_hist, pp.x0),
+                           pinv_left(p.model.B))
+
+    def init(c: Discretised) -> LoopState:
+        pp = c.params.plant
+        return LoopState(plant.init(pp), pred.init(c.pred, pp.x0, pp.u_hist),
+                         ctrl.init(n, pp.x0.dtype), pp.u_hist)
+
+    def true_delay(p: Params, k, t):
+        if not varying_delay:
+            return p.plant.h
+        dp = p.delay_profile
+        u01 = jax.random.uniform(jax.random.fold_in(dp.key, k), (), t.dtype, -1.0, 1.0)
+        h = p.plant.h + dp.amp * jnp.sin(2 * jnp.pi * t / dp.period + dp.phase) + dp.jitter * u01
+        return jnp.clip(h, 0.0, h_max)
+
+    def step(c: Discretised, s: LoopState, inputs):
+        k, t = inputs
+        p = c.params
+        x = s.plant.x
+        pred_state, (X, P, dhat) = pred.step(c.pred, s.pred, (k, x, s.u_prev))
+        r_now, dr_now = reference(p.reference, t)
+        r_ahead, dr_ahead = reference(p.reference, t + p.model.h)
+        r_delayed, _ = reference(p.reference, t - p.plant.h)
+        integ, u = ctrl.step((p.gains, p.model.A, c.Bp), s.integ,
+                             PIInputs(X, r_now, dr_now, r_ahead, dr_ahead, dhat))
+        h_k = true_delay(p, k, t)
+        plant_in = (k, u, h_k) if varying_delay else (k, u)
+        plant_state, (x_next, u_seen) = plant.step(c.plant, s.plant, plant_in)
+        d1 = p.plant.dA @ x + p.plant.dB @ u_seen + p.plant.d
+        out = StepOut(t, x, u, X, P, dhat, d1, r_now, r_ahead, r_delayed, h_k, x_next)
+        return LoopState(plant_state, pred_state, integ, u), out
+
+    return ClosedLoop(scheme, n, m, dt, capacity, r, varying_delay, discretise, init, step)

@@ -1,0 +1,203 @@
+"""Run a closed loop over a horizon under ``lax.scan``, with online metrics.
+
+Nothing of length ``T/dt`` is stored unless asked: the metrics are accumulated in the scan
+carry, so 10^4 scenarios × 10^5 steps need only the states. ``record_every > 0`` additionally
+returns the loop's outputs every ``record_every`` steps (decimated trajectories).
+
+Divergence: a step whose new state is non-finite or beyond ``params.bound`` marks the scenario
+``diverged`` at ``t_diverge`` and freezes it at its last finite state, so it never produces NaN
+for the rest of its run (nor for anything batched beside it, nor for gradients). Metrics of a
+diverged scenario are NaN (undefined) in :class:`Metrics`; the raw accumulators stay finite for
+differentiable objectives (:func:`fpjax.simulate.simulate` returns both).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from fpjax.closed_loop import ClosedLoop, Params
+
+METRIC_NAMES = ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae", "ise", "diverged",
+                "t_diverge")
+
+
+class Acc(NamedTuple):
+    """Online accumulators (per state component unless noted)."""
+
+    se_tail: jnp.ndarray  # Σ e² over the tail
+    se1_tail: jnp.ndarray  # Σ e1² over the tail
+    max_e_tail: jnp.ndarray
+    n_tail: jnp.ndarray  # () samples in the tail
+    iae: jnp.ndarray  # Σ |e| dt
+    ise: jnp.ndarray  # Σ e² dt
+    effort: jnp.ndarray  # Σ u² dt (per input)
+    diverged: jnp.ndarray  # () bool
+    t_diverge: jnp.ndarray  # () first time the bound was crossed (inf if never)
+
+
+class Metrics(NamedTuple):
+    """Per-scenario metrics; e = x - x_r(t), e1 = x - x_r(t - h) (the delayed reference)."""
+
+    rms_e_tail: jnp.ndarray
+    rms_e1_tail: jnp.ndarray
+    max_abs_e_tail: jnp.ndarray
+    iae: jnp.ndarray
+    ise: jnp.ndarray
+    diverged: jnp.ndarray
+    t_diverge: jnp.ndarray
+
+
+class Result(NamedTuple):
+    metrics: Metrics
+    acc: Acc
+    trace: object  # StepOut of decimated samples, or None
+    final: object  # final LoopState
+
+
+def n_steps(T: float, dt: float) -> int:
+    """Number of control steps in a horizon (``round(T/dt)``)."""
+    return int(round(float(T) / float(dt)))
+
+
+def _acc_init(n: int, m: int, dtype) -> Acc:
+    z = jnp.zeros((n,), dtype)
+    return Acc(z, z, z, jnp.zeros((), dtype), z, z, jnp.zeros((m,), dtype),
+               jnp.zeros((), bool), jnp.full((), jnp.inf, dtype))
+
+
+def finalize(acc: Acc) -> Metrics:
+    """Metrics from accumulators; NaN where the scenario diverged."""
+    nan = jnp.nan
+    bad = acc.diverged
+    cnt = jnp.maximum(acc.n_tail, 1.0)
+    pick = lambda v: jnp.where(bad, nan, v)  # noqa: E731
+    return Metrics(pick(jnp.sqrt(acc.se_tail / cnt)), pick(jnp.sqrt(acc.se1_tail / cnt)),
+                   pick(acc.max_e_tail), pick(acc.iae), pick(acc.ise), acc.diverged,
+                   acc.t_diverge)
+
+
+def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int = 0,
+             checkpoint_every: int = 0) -> Result:
+    """Simulate one scenario for ``T`` seconds (``T`` and the two options are static).
+
+    Pure and unjitted: wrap it in ``jit``/``vmap`` at the top (see :func:`batch_simulator`).
+    ``checkpoint_every`` groups the scan into blocks wrapped in ``jax.checkpoint``, so reverse
+    mode stores one carry per block instead of one per step.
+    """
+    dt = system.dt
+    steps = n_steps(T, dt)
+    disc = system.discretise(params)
+    state0 = system.init(disc)
+    dtype = params.plant.x0.dtype
+    t_tail = (1.0 - params.tail_fraction) * steps * dt
+    bound = params.bound
+
+    def body(carry, k):
+        state, acc = carry
+        t = k.astype(dtype) * dt
+        new_state, out = system.step(disc, state, (k, t))
+        bad = (~jnp.all(jnp.isfinite(out.x_next)) | ~jnp.all(jnp.isfinite(out.u))
+               | jnp.any(jnp.abs(out.x_next) > bound))
+        live = ~acc.diverged
+        now_bad = live & bad
+        state = jax.tree_util.tree_map(lambda a, b: jnp.where(acc.diverged | bad, a, b),
+                                       state, new_state)
+        e = out.x - out.x_r
+        e1 = out.x - out.x_r_delayed
+        w = live.astype(dtype)
+        tail = (t >= t_tail) & live
+        wt = tail.astype(dtype)
+        acc = Acc(acc.se_tail + wt * e * e, acc.se1_tail + wt * e1 * e1,
+                  jnp.where(tail, jnp.maximum(acc.max_e_tail, jnp.abs(e)), acc.max_e_tail),
+                  acc.n_tail + wt, acc.iae + w * dt * jnp.abs(e), acc.ise + w * dt * e * e,
+                  acc.effort + w * dt * out.u * out.u, acc.diverged | bad,
+                  jnp.where(now_bad, t + dt, acc.t_diverge))
+        return (state, acc), out
+
+    carry = (state0, _acc_init(system.n, system.m, dtype))
+    block = record_every or checkpoint_every
+    trace = None
+    if block:
+        n_blocks, rest = divmod(steps, block)
+
+        def run_block(carry, k0):
+            carry, outs = lax.scan(body, carry, k0 + jnp.arange(block, dtype=jnp.int32))
+            return carry, jax.tree_util.tree_map(lambda a: a[0], outs)
+
+        if checkpoint_every:
+            run_block = jax.checkpoint(run_block)
+        carry, trace = lax.scan(run_block, carry,
+                                jnp.arange(n_blocks, dtype=jnp.int32) * block)
+        if rest:
+            carry, _ = lax.scan(body, carry,
+                                n_blocks * block + jnp.arange(rest, dtype=jnp.int32))
+        if not record_every:
+            trace = None
+    else:
+        carry, _ = lax.scan(lambda c, k: (body(c, k)[0], None), carry,
+                            jnp.arange(steps, dtype=jnp.int32))
+    state, acc = carry
+    return Result(finalize(acc), acc, trace, state)
+
+
+def batch_simulator(system: ClosedLoop, T: float, *, record_every: int = 0,
+                    checkpoint_every: int = 0):
+    """``jit(vmap(simulate))`` over stacked params (every leaf with a leading batch axis).
+
+    The returned function compiles once per batch shape; numeric values (delays, gains,
+    references, ...) never recompile.
+    """
+
+    def one(p):
+        res = simulate(system, p, T, record_every=record_every,
+                       checkpoint_every=checkpoint_every)
+        return res.metrics, res.acc, res.trace
+
+    return jax.jit(jax.vmap(one))
+
+
+def stack(params_list):
+    """Stack a list of Params (same structure) along a new leading batch axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]),
+                                  *params_list)
+
+
+def broadcast(params: Params, batch: int) -> Params:
+    """Repeat one scenario's Params ``batch`` times (then vary some leaves)."""
+    return jax.tree_util.tree_map(
+        lambda x: jnp.broadcast_to(jnp.asarray(x), (batch,) + jnp.shape(x)), params)
+
+
+def to_numpy(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def run_in_chunks(fn, params: Params, chunk: int, on_chunk=None, start_chunk: int = 0):
+    """Apply a batched function to ``params`` (leading axis S) in chunks of ``chunk``.
+
+    Every call sees the same shapes (the last chunk is padded by repeating its last scenario
+    and the padding is cut from the result), so ``fn`` compiles once. ``on_chunk(i, lo, hi,
+    out)`` is called after each chunk with host (NumPy) results — the sweep layer writes each
+    chunk to disk there, so an interrupted run keeps what it finished. Returns the list of
+    per-chunk host results (``None`` for chunks below ``start_chunk``, which are skipped).
+    """
+    S = jax.tree_util.tree_leaves(params)[0].shape[0]
+    chunk = max(1, min(int(chunk), S))
+    results = []
+    for i, lo in enumerate(range(0, S, chunk)):
+        if i < start_chunk:
+            results.append(None)
+            continue
+        hi = min(lo + chunk, S)
+        idx = np.minimum(np.arange(lo, lo + chunk), hi - 1)
+        part = jax.tree_util.tree_map(lambda x: x[idx], params)
+        out = to_numpy(fn(part))
+        out = jax.tree_util.tree_map(lambda a: a[: hi - lo], out)
+        if on_chunk is not None:
+            on_chunk(i, lo, hi, out)
+        results.append(out)
+    return results

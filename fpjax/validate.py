@@ -1,0 +1,101 @@
+"""Checks of user input that run on concrete values, before anything is traced or compiled.
+
+Every message names the setting and says what to change.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+
+
+class FpjaxInputError(ValueError):
+    """Bad input: the message names the setting and the fix."""
+
+
+def check_positive(name: str, value, hint: str = ""):
+    v = float(value)
+    if not math.isfinite(v) or v <= 0:
+        raise FpjaxInputError(f"{name} must be a finite number > 0, got {value!r}. {hint}".strip())
+
+
+def capacity_for(h_max: float, dt: float) -> int:
+    """Delay-buffer slots needed for delays up to ``h_max`` at step ``dt``."""
+    return int(math.floor(h_max / dt + 1e-9)) + 2
+
+
+def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
+                 batched: bool = False):
+    """Validate a :class:`fpjax.closed_loop.Params` (one scenario, or a batch if ``batched``).
+
+    Checks: every leaf finite; shapes consistent (A (n,n), B (n,m), ...); true and model
+    delays within ``[0, (capacity-2) dt]``; observer pole, divergence bound, tail fraction
+    sensible. ``names`` maps a role to the config key a user sets (for the messages).
+    """
+    names = {"plant.h": "plant.h", "controller.h": "controller.h", "h_max": "h_max",
+             **(names or {})}
+    check_positive("dt", dt, "Set dt to the controller step in seconds, e.g. dt=0.001.")
+    flat, _ = jax.tree_util.tree_flatten_with_path(params)
+    for path, leaf in flat:
+        arr = np.asarray(leaf)
+        if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+            key = jax.tree_util.keystr(path)
+            raise FpjaxInputError(
+                f"parameter {key} has non-finite values ({arr.ravel()[:4]}...); every numeric "
+                "setting must be a finite number: fix it in the config or on the command line.")
+    lead = (slice(None),) if batched else ()
+    pp, model = params.plant, params.model
+    A, B = np.asarray(pp.A), np.asarray(pp.B)
+    sh = A.shape[1:] if batched else A.shape
+    if len(sh) != 2 or sh[0] != sh[1]:
+        raise FpjaxInputError(f"plant A must be square (n, n), got shape {sh}")
+    n = sh[0]
+    shB = B.shape[1:] if batched else B.shape
+    if len(shB) != 2 or shB[0] != n:
+        raise FpjaxInputError(f"plant B must have shape (n, m) = ({n}, m), got {shB}")
+    m = shB[1]
+    expect = {"plant.dA": (pp.dA, (n, n)), "plant.dB": (pp.dB, (n, m)), "plant.d": (pp.d, (n,)),
+              "plant.x0": (pp.x0, (n,)), "plant.u_hist": (pp.u_hist, (m,)),
+              "model.A": (model.A, (n, n)), "model.B": (model.B, (n, m)),
+              "gains.kp": (params.gains.kp, (m, n)), "gains.ki": (params.gains.ki, (m, n))}
+    for key, (val, shape) in expect.items():
+        got = np.shape(val)[1:] if batched else np.shape(val)
+        if tuple(got) != shape:
+            raise FpjaxInputError(f"{key} must have shape {shape} for n={n}, m={m}, got {got}")
+    h_cap = (capacity - 2) * dt
+    for role, h in ((names["plant.h"], pp.h), (names["controller.h"], model.h)):
+        h = np.asarray(h)
+        if np.any(h < 0):
+            raise FpjaxInputError(f"{role} must be >= 0, got {h.min()}")
+        if np.any(h > h_cap + 1e-12):
+            raise FpjaxInputError(
+                f"{role} = {h.max():g} s is beyond the delay buffer, which holds delays up to "
+                f"{h_cap:g} s at dt = {dt:g} (capacity {capacity}). Raise {names['h_max']} to at "
+                f"least {h.max():g}, or lower {role}.")
+    dp = params.delay_profile
+    if dp != ():
+        top = np.asarray(pp.h) + np.abs(np.asarray(dp.amp)) + np.abs(np.asarray(dp.jitter))
+        if np.any(top > h_cap + 1e-12):
+            raise FpjaxInputError(
+                f"the time-varying delay reaches {top.max():g} s (h + |amp| + |jitter|), beyond "
+                f"the buffer's {h_cap:g} s: raise {names['h_max']} or shrink the variation.")
+        if np.any(np.asarray(dp.period) <= 0):
+            raise FpjaxInputError("delay profile period must be > 0")
+        At = np.asarray(pp.A) + np.asarray(pp.dA)
+        norm = np.max(np.abs(np.linalg.eigvals(At.reshape(-1, n, n)))) * dt
+        if norm > 0.5:
+            raise FpjaxInputError(f"time-varying delay needs ‖A+ΔA‖·dt <= 0.5 (got {norm:.3g}): "
+                                  "lower dt")
+    if np.any(np.asarray(params.observer.p0) <= 0):
+        raise FpjaxInputError("observer p0 must be > 0 (the observer's poles sit at -p0)")
+    if np.any(np.asarray(params.bound) <= 0):
+        raise FpjaxInputError("the divergence bound must be > 0")
+    tf = np.asarray(params.tail_fraction)
+    if np.any((tf <= 0) | (tf > 1)):
+        raise FpjaxInputError(f"tail_fraction must lie in (0, 1], got {tf}")
+    BtB = np.asarray(model.B).reshape(-1, n, m)
+    for Bm in BtB:
+        if np.linalg.matrix_rank(Bm) < m:
+            raise FpjaxInputError("model B must have full column rank (B⁺ = (BᵀB)⁻¹Bᵀ is used)")
+    return n, m
