@@ -116,3 +116,69 @@ def fail(err: Exception) -> None:
 def to_plain(cfg: Any):
     return OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, (DictConfig, ListConfig)) \
         else cfg
+
+
+# --------------------------------------------------------------------------------------------
+# Plant kinds: how the CLIs (sim, sweep, tune, report) talk to a family of plants.
+# A kind is any object with these members (see ScalarKind below for the reference):
+#   name: str; knobs: tuple[str, ...]; output_names: tuple[str, ...] (one per metric component)
+#   values(cfg, controller=None) -> dict        base knob values of the config
+#   complete(values, cfg) -> dict               defaults filled; unknown knobs -> KeyError
+#   make_params(values, dtype) -> Params        pure jnp (vmappable over (S,) columns)
+#   system(cfg, scheme, controller=None)        structure (closed loop) for one scheme
+#   simulate(system, params, T, record_every=0, checkpoint_every=0) -> fpjax.simulate.Result
+#   schemes: tuple[str, ...]                    controller names this kind supports
+#   check(cfg, schemes) -> None                 raises FpjaxInputError
+# Register new kinds in KINDS as "module:attribute" (imported lazily).
+# --------------------------------------------------------------------------------------------
+
+
+class ScalarKind:
+    """Scalar LTI plants (the DC motor of Table II and its kin)."""
+
+    name = "scalar"
+    output_names = ("x",)
+    schemes = tuple(SCHEMES)
+
+    @property
+    def knobs(self):
+        from fpjax.scenarios import KNOBS
+        return KNOBS
+
+    def values(self, cfg, controller=None):
+        return scenario_values(cfg, controller)
+
+    def complete(self, values, cfg):
+        from fpjax.scenarios import complete
+        return complete(values, varying_delay=varying_delay(cfg))
+
+    def make_params(self, values, dtype=jnp.float64):
+        from fpjax.scenarios import make_params
+        return make_params(values, dtype)
+
+    def system(self, cfg, scheme, controller=None):
+        return loop_from_cfg(cfg, scheme, controller)
+
+    def simulate(self, system, params, T, record_every=0, checkpoint_every=0):
+        from fpjax.simulate import simulate
+        return simulate(system, params, T, record_every=record_every,
+                        checkpoint_every=checkpoint_every)
+
+    def check(self, cfg, schemes):
+        check_cfg(cfg, schemes)
+
+
+KINDS = {"scalar": "fpjax.cli.common:SCALAR", "uav": "fpjax.cli.uav:UAV"}
+SCALAR = ScalarKind()
+
+
+def plant_kind(cfg_or_name):
+    """The kind object for ``cfg.plant.kind`` (or a kind name)."""
+    import importlib
+
+    name = cfg_or_name if isinstance(cfg_or_name, str) else str(cfg_or_name.plant.get("kind",
+                                                                                        "scalar"))
+    if name not in KINDS:
+        raise FpjaxInputError(f"plant.kind={name} is unknown; known kinds: {sorted(KINDS)}")
+    mod, attr = KINDS[name].split(":")
+    return getattr(importlib.import_module(mod), attr)
