@@ -108,6 +108,19 @@ class ClosedLoop(NamedTuple):
     discretise: Callable
     init: Callable
     step: Callable
+    freeze: Callable
+
+
+def freeze_state(old: LoopState, new: LoopState, stop) -> LoopState:
+    """Keep ``old`` where ``stop`` (a diverged scenario), except the ring buffers: selecting a
+    whole buffer each step would be a pass over it (an XLA copy), and once every small state
+    is frozen, what the buffers receive no longer reaches any metric."""
+    keep = lambda a, b: jnp.where(stop, a, b)  # noqa: E731
+    tm = jax.tree_util.tree_map
+    plant = new.plant._replace(x=keep(old.plant.x, new.plant.x))
+    pred = tm(keep, old.pred._replace(buf=()), new.pred._replace(buf=()))._replace(
+        buf=new.pred.buf)
+    return LoopState(plant, pred, keep(old.integ, new.integ), keep(old.u_prev, new.u_prev))
 
 
 def closed_loop(scheme: str, *, n: int, m: int, dt: float, capacity: int, r: int = 2,
@@ -162,4 +175,5 @@ def closed_loop(scheme: str, *, n: int, m: int, dt: float, capacity: int, r: int
         out = StepOut(t, x, u, X, P, dhat, d1, r_now, r_ahead, r_delayed, h_k, x_next)
         return LoopState(plant_state, pred_state, integ, u), out
 
-    return ClosedLoop(scheme, n, m, dt, capacity, r, varying_delay, discretise, init, step)
+    return ClosedLoop(scheme, n, m, dt, capacity, r, varying_delay, discretise, init, step,
+                      freeze_state)

@@ -104,8 +104,7 @@ def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int 
                | jnp.any(jnp.abs(out.x_next) > bound))
         live = ~acc.diverged
         now_bad = live & bad
-        state = jax.tree_util.tree_map(lambda a, b: jnp.where(acc.diverged | bad, a, b),
-                                       state, new_state)
+        state = system.freeze(state, new_state, acc.diverged | bad)
         e = out.x - out.x_r
         e1 = out.x - out.x_r_delayed
         w = live.astype(dtype)
