@@ -1,0 +1,587 @@
+"""The multirotor UAV study (seed §IV-B, eqs. 18-19, Fig. 6; methods.md §7).
+
+Plant (the corrected model (18), 12 states ``x = [p, v, η, η']``, ``η = (φ, θ, ψ)``), all four
+virtual inputs ``U = (U1, U2, U3, U4)`` arriving ``h`` late, hover history ``U(t<0) = (g, 0, 0, 0)``:
+
+    v'  = k_T R(η) e3 U1(t-h) - g e3 - c_{1..3} v + d_pos
+    φ'' = k_I U2(t-h) - c4 φ' + (Iyy - Izz)/Ixx θ'ψ' + d_φ      (the seed's "U2 - c4 θ'" for θ''
+    θ'' = k_I U3(t-h) - c5 θ' + (Izz - Ixx)/Iyy φ'ψ' + d_θ       is a typo, methods.md §7)
+    ψ'' = k_I U4(t-h) - c6 ψ' + (Ixx - Iyy)/Izz φ'θ' + d_ψ
+
+``k_T = m̂/m`` and ``k_I = Î/I`` are the mass and inertia errors (1 for an exact model: the
+virtual inputs are accelerations computed with the nominal mass and inertia). The disturbances
+are constant external accelerations (-0.3 per position axis, -0.2 per angular axis).
+:func:`mixing_matrix` gives Λ (``U = Λ F``) for users who simulate motor forces
+(:func:`uav_motor_vector_field`).
+
+Controller (19): six per-axis double integrators ``q'' = u + d`` (x, y, z with ``u = a_c`` the
+commanded acceleration; φ, θ, ψ with ``u = τ_c`` the commanded angular acceleration), each with
+the ``X_p2`` predictor of [5] and the disturbance predictor of methods.md §3 (the core's
+:func:`fpjax.observer.disturbance_predictor` with n = 1, vmapped over the axes). The predictor
+integral for ``A = [[0,1],[0,0]]``, ``B = [0,1]ᵀ`` is exact with two window sums of
+``w = u + d̂(·+ĥ)``: ``I = [Δ² Σ_j (j - 1/2) w_{k-j}, Δ Σ_j w_{k-j}]`` (plus the fractional piece of
+ĥ), kept by sliding recursions and re-synchronised directly from the ring buffer every
+``resync_every`` steps. Position: ``a_c = -K1 (X_p2,pos - x_d1(τ)) + p_d''(τ) - d̂1(t+ĥ)``,
+thrust-vector inversion ``T = a_c + g e3``, ``U1 = |T|``, ``φ_d = asin((T_x sψ_d - T_y cψ_d)/U1)``,
+``θ_d = atan2(T_x cψ_d + T_y sψ_d, T_z)``, ``ψ_d = 0``. Attitude:
+``τ_c = -K2 (X_p2,att - [η_d; η_d']) + η_d'' - d̂2(t+ĥ)``, with ``η_d', η_d''`` from filtered
+differences (a dirty derivative of time constant ``rate_tau``, weighted by ``rate_ff``).
+
+The position observer uses the *realised* input ``R(η(t)) e3 U1(t-ĥ) - g e3`` from the measured
+attitude (the commanded ``a_c(t-ĥ)`` makes the cascade diverge, methods.md §7): over each step
+the thrust direction is the mean of its two end values and ``U1(t-ĥ)`` is the held command in force
+on each piece of the step (split at the model delay's fraction, like the torques). Pairing the
+direction with the command that starts at the step's end instead adds ``≈ (dt/2) U1'`` to the
+measured disturbance, which the r = 2 Taylor step amplifies into divergence (the half-step trap
+of methods.md §3).
+
+Schemes (:data:`UAV_SCHEMES`): ``"proposed"`` (the seed: references previewed at ``t + ĥ``,
+disturbance prediction of order r) and ``"sanz2017"`` (the baseline [7] as methods.md §7
+reconstructs it: the same predictor feedback on the *current* references, ``τ = t``, with a
+current disturbance estimate, r = 0).
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from fpjax.delay import delay_line, split_delay
+from fpjax.nonlinear import NLPlantParams, rk4_plant
+from fpjax.observer import ObserverParams, disturbance_predictor
+from fpjax.simulate import Acc, Metrics, Result, finalize, n_steps
+
+G = 9.81
+MIX_GAINS = (1.11, 5.16, 5.16, 2.34)
+# "+" frame sign pattern [G]: the seed's Λ lost its signs (methods.md §7)
+MIX_SIGNS = ((1.0, 1.0, 1.0, 1.0), (0.0, -1.0, 0.0, 1.0), (-1.0, 0.0, 1.0, 0.0),
+             (1.0, -1.0, 1.0, -1.0))
+AXES = ("x", "y", "z", "phi", "theta", "psi")
+OUTPUT_NAMES = ("x", "y", "z")
+N_STATE, N_INPUT = 12, 4
+
+
+# ---------------------------------------------------------------------------------------------
+# Plant
+# ---------------------------------------------------------------------------------------------
+class UAVPhys(NamedTuple):
+    """The vehicle's truth (leaves): g (), drag (6,) c_1..c_6, inertia (3,) true (Ixx, Iyy, Izz),
+    thrust_gain () = m̂/m, torque_gain (3,) = Î/I per axis, d (6,) constant external
+    accelerations (x, y, z, φ, θ, ψ)."""
+
+    g: jnp.ndarray
+    drag: jnp.ndarray
+    inertia: jnp.ndarray
+    thrust_gain: jnp.ndarray
+    torque_gain: jnp.ndarray
+    d: jnp.ndarray
+
+
+def thrust_direction(eta):
+    """``R(η) e3`` for ZYX Euler angles: the body z axis in the world frame."""
+    phi, th, psi = eta[0], eta[1], eta[2]
+    cf, sf, ct, st, cp, sp = (jnp.cos(phi), jnp.sin(phi), jnp.cos(th), jnp.sin(th),
+                              jnp.cos(psi), jnp.sin(psi))
+    return jnp.stack([cf * st * cp + sf * sp, cf * st * sp - sf * cp, cf * ct])
+
+
+def uav_vector_field(p: UAVPhys, x, u):
+    """The corrected model (18): ``x' = f(p, x, U(t-h))`` with drag and gyroscopic terms."""
+    v, eta, w = x[3:6], x[6:9], x[9:12]
+    Ixx, Iyy, Izz = p.inertia[0], p.inertia[1], p.inertia[2]
+    e3 = jnp.zeros((3,), x.dtype).at[2].set(1.0)
+    acc = p.thrust_gain * u[0] * thrust_direction(eta) - p.g * e3 - p.drag[:3] * v + p.d[:3]
+    gyro = jnp.stack([(Iyy - Izz) / Ixx * w[1] * w[2], (Izz - Ixx) / Iyy * w[0] * w[2],
+                      (Ixx - Iyy) / Izz * w[0] * w[1]])
+    alpha = p.torque_gain * u[1:4] - p.drag[3:] * w + gyro + p.d[3:]
+    return jnp.concatenate([v, acc, w, alpha])
+
+
+def mixing_matrix(gains=MIX_GAINS, dtype=jnp.float64):
+    """Λ with ``U = Λ F`` (motor forces F → virtual inputs): ``diag(1.11, 5.16, 5.16, 2.34) S``,
+    S the "+" frame sign pattern (methods.md §7, [G]). Hover: ``F_i = g / (4 · 1.11)``."""
+    return jnp.diag(jnp.asarray(gains, dtype)) @ jnp.asarray(MIX_SIGNS, dtype)
+
+
+def motor_forces(U, lam):
+    """The motor forces that realise virtual inputs ``U`` (``Λ⁻¹ U``)."""
+    return jnp.linalg.solve(lam, U)
+
+
+class MotorPhys(NamedTuple):
+    """:class:`UAVPhys` plus the mixing matrix, for plants driven by motor forces."""
+
+    base: UAVPhys
+    lam: jnp.ndarray  # (4, 4)
+
+
+def uav_motor_vector_field(p: MotorPhys, x, F):
+    """Model (18) driven by motor forces F (``U = Λ F``): use with ``rk4_plant(..., m=4)``."""
+    return uav_vector_field(p.base, x, p.lam @ F)
+
+
+def hover_input(g, dtype=jnp.float64):
+    """``U = (g, 0, 0, 0)``: the input history before t = 0 (methods.md §7)."""
+    return jnp.zeros((N_INPUT,), dtype).at[0].set(g)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reference (figure eight at constant altitude) with analytic derivatives
+# ---------------------------------------------------------------------------------------------
+class UAVRef(NamedTuple):
+    """``p_d(t) = offset + amp sin(omega t + phase)`` per position axis (each (3,))."""
+
+    offset: jnp.ndarray
+    amp: jnp.ndarray
+    omega: jnp.ndarray
+    phase: jnp.ndarray
+
+
+def uav_reference(p: UAVRef, t):
+    """``(p_d, p_d', p_d'')`` at a scalar time t."""
+    t = jnp.asarray(t, p.amp.dtype)
+    arg = p.omega * t + p.phase
+    s, c = jnp.sin(arg), jnp.cos(arg)
+    return p.offset + p.amp * s, p.amp * p.omega * c, -p.amp * p.omega * p.omega * s
+
+
+# ---------------------------------------------------------------------------------------------
+# Controller (19) and the baseline [7]
+# ---------------------------------------------------------------------------------------------
+class UAVScheme(NamedTuple):
+    preview: bool
+    r: int | None  # None: the configured order; an int fixes it
+    description: str
+
+
+UAV_SCHEMES = {
+    "proposed": UAVScheme(True, None, "Lee & Son (19): X_p2 per axis, references at t+h, "
+                                      "disturbance prediction d̂(t+h) of order r"),
+    "sanz2017": UAVScheme(False, 0, "[7] Sanz et al. 2017 as reconstructed (methods.md §7): "
+                                    "X_p2 per axis, current references, current d̂ (r = 0)"),
+}
+
+
+class UAVGains(NamedTuple):
+    """K1 = [k1p I, k1d I] (position), K2 = [k2p I, k2d I] (attitude); each ()."""
+
+    k1p: jnp.ndarray
+    k1d: jnp.ndarray
+    k2p: jnp.ndarray
+    k2d: jnp.ndarray
+
+
+class UAVParams(NamedTuple):
+    """Every number of one UAV scenario (a sweep stacks these leaves and vmaps)."""
+
+    plant: NLPlantParams  # f = UAVPhys
+    h_model: jnp.ndarray  # () model delay ĥ
+    g_model: jnp.ndarray  # () gravity the controller assumes
+    gains: UAVGains
+    observer: ObserverParams
+    reference: UAVRef
+    rate_ff: jnp.ndarray  # () weight of the η_d', η_d'' feedforward (0: off, 1: on)
+    rate_tau: jnp.ndarray  # () dirty-derivative time constant [s]
+    bound: jnp.ndarray  # () divergence bound on max |x|
+    tail_fraction: jnp.ndarray  # ()
+
+
+class CtrlCoeffs(NamedTuple):
+    N: jnp.ndarray
+    f: jnp.ndarray
+    obs: object
+    alpha: jnp.ndarray  # e^{-dt/rate_tau}
+
+
+class CtrlState(NamedTuple):
+    buf: jnp.ndarray  # rows [u (6), w = u + d̂ (6), U1 (1)] per step
+    S0: jnp.ndarray  # Σ_{j=1..N̂} w_{k-j}
+    S1: jnp.ndarray  # Σ_{j=1..N̂} j w_{k-j}
+    Z: jnp.ndarray  # (6, r+1) observer states per axis
+    vel_prev: jnp.ndarray  # (6,) [v, η'] at t_{k-1}
+    dir_prev: jnp.ndarray  # (3,) thrust direction R(η) e3 at t_{k-1}
+    dhat: jnp.ndarray  # (6,) d̂(t_{k-1} + ĥ)
+    u_prev: jnp.ndarray  # (6,) [a_c, τ_c] of step k-1
+    U1_prev: jnp.ndarray  # ()
+    lp1: jnp.ndarray  # (3,) low-passed η_d
+    lp2: jnp.ndarray  # (3,) low-passed η_d' estimate
+
+
+class CtrlOut(NamedTuple):
+    U: jnp.ndarray  # (4,) virtual inputs sent
+    X: jnp.ndarray  # (12,) the predictions, in state order
+    dhat: jnp.ndarray  # (6,)
+    eta_d: jnp.ndarray  # (3,)
+    p_target: jnp.ndarray  # (3,) the position reference the error is formed on
+
+
+WIDTH = 13
+
+
+def uav_controller(scheme: str, dt: float, capacity: int, *, r: int = 2,
+                   gain_rule: str = "binomial", resync_every: int | None = None):
+    """Factory (structure only) of the controller (19) (``scheme="proposed"``) or the baseline
+    [7] (``"sanz2017"``). ``discretise(params) -> coeffs``; ``init(coeffs, params) -> state``;
+    ``step(params, coeffs, state, (k, t, x_k)) -> (state, CtrlOut)``."""
+    if scheme not in UAV_SCHEMES:
+        raise ValueError(f"unknown UAV controller {scheme!r}; choose one of {sorted(UAV_SCHEMES)}")
+    sch = UAV_SCHEMES[scheme]
+    r = sch.r if sch.r is not None else int(r)
+    obs = disturbance_predictor(1, 1, r, dt, gain_rule)
+    line = delay_line(capacity, WIDTH)
+    period = int(resync_every or capacity)
+    # vmapped over the six axes; the coefficients (A = 0, B = 1 per axis) are shared
+    obs_step = jax.vmap(obs.step, in_axes=(None, 0, (None, 0, 0, 0, 0)))
+    obs_est = jax.vmap(obs.estimate, in_axes=(None, 0, 0))
+
+    def discretise(p: UAVParams) -> CtrlCoeffs:
+        dtype = p.h_model.dtype
+        N, f = split_delay(p.h_model, dt)
+        co = obs.discretise(p.observer, jnp.zeros((1, 1), dtype), jnp.ones((1, 1), dtype),
+                            p.h_model, f)
+        return CtrlCoeffs(N, f, co, jnp.exp(-dt / p.rate_tau))
+
+    def init(c: CtrlCoeffs, p: UAVParams) -> CtrlState:
+        x0 = p.plant.x0
+        dtype = x0.dtype
+        z6, z3 = jnp.zeros((6,), dtype), jnp.zeros((3,), dtype)
+        U1h = p.plant.u_hist[0]
+        # hover history: a_c = 0, τ_c = 0, d̂ = 0, so w = 0 and both window sums start at 0
+        row = jnp.concatenate([z6, z6, U1h[None]])
+        vel0 = jnp.concatenate([x0[3:6], x0[9:12]])
+        Z0 = jax.vmap(obs.init, in_axes=(None, 0))(c.obs, vel0[:, None])
+        return CtrlState(line.init(row), z6, z6, Z0, vel0, thrust_direction(x0[6:9]), z6, z6,
+                         U1h, z3, z3)
+
+    def direct_sums(c: CtrlCoeffs, buf, k_last):
+        """S0, S1 straight from the ring buffer (the row of step k_last has weight j = 1)."""
+        pos = jnp.arange(capacity, dtype=jnp.int32)
+        j = jnp.mod(k_last - pos, capacity) + 1
+        mask = (j <= c.N).astype(buf.dtype)
+        w = buf[:, 6:12]
+        return (mask[:, None] * w).sum(0), ((mask * j.astype(buf.dtype))[:, None] * w).sum(0)
+
+    def step(p: UAVParams, c: CtrlCoeffs, s: CtrlState, inputs):
+        k, t, x = inputs
+        dtype = x.dtype
+        km1 = k - 1
+        w_prev = s.u_prev + s.dhat  # the prediction made at t_{k-1} (eq. 11)
+        buf = line.push(s.buf, km1, jnp.concatenate([s.u_prev, w_prev, s.U1_prev[None]]))
+        row_N = line.tap(buf, km1, c.N)  # step k-1-N̂
+        w_old = row_N[6:12]
+        Nf = c.N.astype(dtype)
+        S0 = s.S0 + w_prev - w_old
+        S1 = s.S1 + s.S0 + w_prev - (Nf + 1.0) * w_old
+        S0, S1 = lax.cond(jnp.mod(k, period) == 0, lambda: direct_sums(c, buf, km1),
+                          lambda: (S0, S1))
+        # disturbance predictor over [t_{k-1}, t_k]
+        q = jnp.concatenate([x[0:3], x[6:9]])
+        vel = jnp.concatenate([x[3:6], x[9:12]])
+        # realised input over [t_{k-1}, t_k]: U1_{k-2-N̂} on the first f̂ of it, then U1_{k-1-N̂}
+        dir_now = thrust_direction(x[6:9])
+        dir_mean = 0.5 * (s.dir_prev + dir_now)
+        e3g = jnp.zeros((3,), dtype).at[2].set(p.g_model)
+        row_N1 = line.tap(buf, km1, c.N + 1)
+        u_a = jnp.concatenate([dir_mean * row_N1[12] - e3g, row_N1[3:6]])
+        u_b = jnp.concatenate([dir_mean * row_N[12] - e3g, row_N[3:6]])
+        Z = obs_step(c.obs, s.Z, (k, s.vel_prev[:, None], vel[:, None], u_a[:, None],
+                                  u_b[:, None]))
+        dhat = obs_est(c.obs, Z, vel[:, None])[0][:, 0]
+        # X_p2 per axis: e^{Aĥ}[q; q'] + exact sum (+ fractional piece of ĥ)
+        hm, fr = p.h_model, c.f
+        Iq = dt * dt * (S1 - 0.5 * S0) + (0.5 * fr * fr + Nf * fr) * dt * dt * w_old
+        Iv = dt * S0 + fr * dt * w_old
+        Xq = q + hm * vel + Iq
+        Xv = vel + Iv
+        # position loop
+        tau = t + hm if sch.preview else t
+        pd, vd, ad = uav_reference(p.reference, tau)
+        gn = p.gains
+        a_c = -gn.k1p * (Xq[:3] - pd) - gn.k1d * (Xv[:3] - vd) + ad - dhat[:3]
+        T = a_c + jnp.zeros((3,), dtype).at[2].set(p.g_model)
+        U1 = jnp.sqrt(T @ T)
+        psi_d = jnp.zeros((), dtype)
+        sp, cp = jnp.sin(psi_d), jnp.cos(psi_d)
+        phi_d = jnp.arcsin(jnp.clip((T[0] * sp - T[1] * cp) / U1, -1.0, 1.0))
+        th_d = jnp.arctan2(T[0] * cp + T[1] * sp, T[2])
+        eta_d = jnp.stack([phi_d, th_d, psi_d])
+        # η_d', η_d'' by two dirty derivatives (state reset to the signal at k = 0)
+        lp1 = jnp.where(k == 0, eta_d, s.lp1)
+        rate = (eta_d - lp1) / p.rate_tau
+        lp2 = jnp.where(k == 0, rate, s.lp2)
+        accd = (rate - lp2) / p.rate_tau
+        lp1n = c.alpha * lp1 + (1.0 - c.alpha) * eta_d
+        lp2n = c.alpha * lp2 + (1.0 - c.alpha) * rate
+        etad_d, etad_dd = p.rate_ff * rate, p.rate_ff * accd
+        # attitude loop (the setpoint computed at t is the target for t + ĥ)
+        tau_c = (-gn.k2p * (Xq[3:] - eta_d) - gn.k2d * (Xv[3:] - etad_d) + etad_dd
+                 - dhat[3:])
+        u_axis = jnp.concatenate([a_c, tau_c])
+        U = jnp.concatenate([U1[None], tau_c])
+        X = jnp.concatenate([Xq[:3], Xv[:3], Xq[3:], Xv[3:]])
+        new = CtrlState(buf, S0, S1, Z, vel, dir_now, dhat, u_axis, U1, lp1n, lp2n)
+        return new, CtrlOut(U, X, dhat, eta_d, pd)
+
+    return r, discretise, init, step
+
+
+class UAVDisc(NamedTuple):
+    params: UAVParams
+    plant: object
+    ctrl: CtrlCoeffs
+
+
+class UAVState(NamedTuple):
+    plant: object
+    ctrl: CtrlState
+
+
+class UAVStepOut(NamedTuple):
+    t: jnp.ndarray
+    x: jnp.ndarray  # (12,) x(t_k)
+    u: jnp.ndarray  # (4,) U_k
+    X: jnp.ndarray  # (12,) predictions (state order)
+    dhat: jnp.ndarray  # (6,) d̂(t_k + ĥ) per axis
+    eta_d: jnp.ndarray  # (3,) attitude setpoint
+    x_r: jnp.ndarray  # (3,) p_d(t_k)
+    x_r_ahead: jnp.ndarray  # (3,) p_d(t_k + ĥ)
+    x_r_delayed: jnp.ndarray  # (3,) p_d(t_k - h)
+    x_next: jnp.ndarray
+
+
+class UAVLoop(NamedTuple):
+    scheme: str
+    n: int
+    m: int
+    dt: float
+    capacity: int
+    substeps: int
+    r: int
+    discretise: Callable
+    init: Callable
+    step: Callable
+
+
+def uav_loop(scheme: str, *, dt: float, capacity: int, substeps: int = 1, r: int = 2,
+             gain_rule: str = "binomial", resync_every: int | None = None) -> UAVLoop:
+    """Factory (structure only) of the UAV closed loop: controller → delay line → RK4 plant.
+    ``discretise(params)``, ``init(disc)``, ``step(disc, state, (k, t)) -> (state, UAVStepOut)``,
+    the protocol of :func:`fpjax.closed_loop.closed_loop`."""
+    plant = rk4_plant(uav_vector_field, N_STATE, N_INPUT, dt, substeps, capacity)
+    r_used, c_disc, c_init, c_step = uav_controller(scheme, dt, capacity, r=r,
+                                                    gain_rule=gain_rule,
+                                                    resync_every=resync_every)
+
+    def discretise(p: UAVParams) -> UAVDisc:
+        return UAVDisc(p, plant.discretise(p.plant), c_disc(p))
+
+    def init(c: UAVDisc) -> UAVState:
+        return UAVState(plant.init(c.params.plant), c_init(c.ctrl, c.params))
+
+    def step(c: UAVDisc, s: UAVState, inputs):
+        k, t = inputs
+        p = c.params
+        x = s.plant.x
+        cs, co = c_step(p, c.ctrl, s.ctrl, (k, t, x))
+        ps, (x_next, _) = plant.step(c.plant, s.plant, (k, co.U))
+        pd_now = uav_reference(p.reference, t)[0]
+        pd_ahead = uav_reference(p.reference, t + p.h_model)[0]
+        pd_late = uav_reference(p.reference, t - p.plant.h)[0]
+        out = UAVStepOut(t, x, co.U, co.X, co.dhat, co.eta_d, pd_now, pd_ahead, pd_late, x_next)
+        return UAVState(ps, cs), out
+
+    return UAVLoop(scheme, N_STATE, N_INPUT, dt, capacity, substeps, r_used, discretise, init,
+                   step)
+
+
+# ---------------------------------------------------------------------------------------------
+# Simulation with online per-axis metrics (position x, y, z)
+# ---------------------------------------------------------------------------------------------
+def simulate_uav(system: UAVLoop, params: UAVParams, T: float, *, record_every: int = 0,
+                 checkpoint_every: int = 0) -> Result:
+    """Simulate one UAV scenario for ``T`` seconds; metrics per position axis (x, y, z) with
+    ``e = p - p_d(t)`` and ``e1 = p - p_d(t - h)`` (names as :data:`fpjax.METRIC_NAMES`).
+
+    Pure and unjitted (jit/vmap at the top). A scenario whose state leaves ``bound`` or turns
+    non-finite is frozen at its last good state and marked diverged (its metrics are NaN).
+    """
+    dt = system.dt
+    steps = n_steps(T, dt)
+    disc = system.discretise(params)
+    state0 = system.init(disc)
+    dtype = params.plant.x0.dtype
+    t_tail = (1.0 - params.tail_fraction) * steps * dt
+    bound = params.bound
+
+    def body(carry, k):
+        state, acc = carry
+        t = k.astype(dtype) * dt
+        new_state, out = system.step(disc, state, (k, t))
+        bad = (~jnp.all(jnp.isfinite(out.x_next)) | ~jnp.all(jnp.isfinite(out.u))
+               | jnp.any(jnp.abs(out.x_next) > bound))
+        live = ~acc.diverged
+        state = jax.tree_util.tree_map(lambda a, b: jnp.where(acc.diverged | bad, a, b),
+                                       state, new_state)
+        p = out.x[:3]
+        e = p - out.x_r
+        e1 = p - out.x_r_delayed
+        w = live.astype(dtype)
+        tail = (t >= t_tail) & live
+        wt = tail.astype(dtype)
+        acc = Acc(acc.se_tail + wt * e * e, acc.se1_tail + wt * e1 * e1,
+                  jnp.where(tail, jnp.maximum(acc.max_e_tail, jnp.abs(e)), acc.max_e_tail),
+                  acc.n_tail + wt, acc.iae + w * dt * jnp.abs(e), acc.ise + w * dt * e * e,
+                  acc.effort + w * dt * out.u * out.u, acc.diverged | bad,
+                  jnp.where(live & bad, t + dt, acc.t_diverge))
+        return (state, acc), out
+
+    z3 = jnp.zeros((3,), dtype)
+    acc0 = Acc(z3, z3, z3, jnp.zeros((), dtype), z3, z3, jnp.zeros((N_INPUT,), dtype),
+               jnp.zeros((), bool), jnp.full((), jnp.inf, dtype))
+    carry = (state0, acc0)
+    block = record_every or checkpoint_every
+    trace = None
+    if block:
+        n_blocks, rest = divmod(steps, block)
+
+        def run_block(carry, k0):
+            carry, outs = lax.scan(body, carry, k0 + jnp.arange(block, dtype=jnp.int32))
+            return carry, jax.tree_util.tree_map(lambda a: a[0], outs)
+
+        if checkpoint_every:
+            run_block = jax.checkpoint(run_block)
+        carry, trace = lax.scan(run_block, carry, jnp.arange(n_blocks, dtype=jnp.int32) * block)
+        if rest:
+            carry, _ = lax.scan(body, carry, n_blocks * block + jnp.arange(rest, dtype=jnp.int32))
+        if not record_every:
+            trace = None
+    else:
+        carry, _ = lax.scan(lambda c, k: (body(c, k)[0], None), carry,
+                            jnp.arange(steps, dtype=jnp.int32))
+    state, acc = carry
+    return Result(finalize(acc), acc, trace, state)
+
+
+def uav_batch_simulator(system: UAVLoop, T: float, *, record_every: int = 0):
+    """``jit(vmap(simulate_uav))`` over stacked :class:`UAVParams` (compiles once per shape)."""
+
+    def one(p):
+        res = simulate_uav(system, p, T, record_every=record_every)
+        return res.metrics, res.acc, res.trace
+
+    return jax.jit(jax.vmap(one))
+
+
+# ---------------------------------------------------------------------------------------------
+# Knobs: config keys → UAVParams (pure jnp, vmappable), as fpjax.scenarios does for scalars
+# ---------------------------------------------------------------------------------------------
+DEFAULTS = {
+    "plant.h": 1.0, "plant.g": G, "plant.drag": 0.01, "plant.Ixx": 0.032, "plant.Iyy": 0.032,
+    "plant.Izz": 0.064, "plant.mass_rel": 0.0, "plant.inertia_rel": 0.0,
+    "plant.x0": 0.0, "plant.y0": 0.0, "plant.z0": 10.0,
+    "plant.disturbance.x": -0.3, "plant.disturbance.y": -0.3, "plant.disturbance.z": -0.3,
+    "plant.disturbance.phi": -0.2, "plant.disturbance.theta": -0.2,
+    "plant.disturbance.psi": -0.2, "plant.disturbance.scale": 1.0,
+    "plant.reference.x_amp": 5.0, "plant.reference.x_omega": 0.1 * math.pi,
+    "plant.reference.x_phase": 0.0, "plant.reference.y_amp": 5.0,
+    "plant.reference.y_omega": 0.05 * math.pi, "plant.reference.y_phase": 0.0,
+    "plant.reference.z": 10.0,
+    "plant.control.k1p": 0.3, "plant.control.k1d": 1.0, "plant.control.k2p": 6.0,
+    "plant.control.k2d": 3.0, "plant.control.p0": 10.0, "plant.control.rate_ff": 1.0,
+    "plant.control.rate_tau": 0.05,
+    "sim.bound": 1.0e3, "sim.tail_fraction": 1.0 / 3.0,
+}
+# plant.control.h (the model delay ĥ) defaults to plant.h when absent
+KNOBS = tuple(DEFAULTS) + ("plant.control.h",)
+
+
+def complete(values) -> dict:
+    """Fill defaults and check names: unknown knobs are an error that lists the known ones."""
+    unknown = sorted(set(values) - set(KNOBS))
+    if unknown:
+        raise KeyError(f"unknown UAV scenario setting(s) {unknown}; known settings: {list(KNOBS)}")
+    out = dict(DEFAULTS)
+    out.update(values)
+    return out
+
+
+def make_params(values, dtype=jnp.float64) -> UAVParams:
+    """:class:`UAVParams` of one scenario from knob values (jnp only; vmap it for a batch).
+
+    ``values`` must be :func:`complete`; ``plant.control.h`` absent means ĥ = h."""
+    g = lambda k: jnp.asarray(values[k], dtype)  # noqa: E731
+    h = g("plant.h")
+    hm = g("plant.control.h") if "plant.control.h" in values else h
+    grav = g("plant.g")
+    inertia = jnp.stack([g("plant.Ixx"), g("plant.Iyy"), g("plant.Izz")])
+    one_ir = 1.0 + g("plant.inertia_rel")
+    sc = g("plant.disturbance.scale")
+    d = sc * jnp.stack([g(f"plant.disturbance.{a}") for a in AXES])
+    phys = UAVPhys(grav, jnp.broadcast_to(g("plant.drag"), (6,)), inertia * one_ir,
+                   1.0 / (1.0 + g("plant.mass_rel")), jnp.broadcast_to(1.0 / one_ir, (3,)), d)
+    x0 = jnp.zeros((N_STATE,), dtype).at[0].set(g("plant.x0")).at[1].set(g("plant.y0"))
+    x0 = x0.at[2].set(g("plant.z0"))
+    plant = NLPlantParams(phys, h, x0, hover_input(grav, dtype))
+    z = jnp.zeros((), dtype)
+    rf = "plant.reference."
+    ref = UAVRef(jnp.stack([z, z, g(rf + "z")]), jnp.stack([g(rf + "x_amp"), g(rf + "y_amp"), z]),
+                 jnp.stack([g(rf + "x_omega"), g(rf + "y_omega"), z]),
+                 jnp.stack([g(rf + "x_phase"), g(rf + "y_phase"), z]))
+    ct = "plant.control."
+    gains = UAVGains(g(ct + "k1p"), g(ct + "k1d"), g(ct + "k2p"), g(ct + "k2d"))
+    return UAVParams(plant, hm, grav, gains, ObserverParams(g(ct + "p0")), ref,
+                     g(ct + "rate_ff"), g(ct + "rate_tau"), g("sim.bound"),
+                     g("sim.tail_fraction"))
+
+
+def make_batch(columns, dtype=jnp.float64) -> UAVParams:
+    """Batched params from knob columns ((S,) arrays or scalars, broadcast)."""
+    S = max([np.shape(v)[0] for v in columns.values() if np.ndim(v) >= 1] or [1])
+    cols = {k: jnp.broadcast_to(jnp.asarray(v, dtype), (S,)) for k, v in columns.items()}
+    return jax.vmap(lambda c: make_params(c, dtype))(cols)
+
+
+def uav_params(dtype=jnp.float64, **overrides) -> UAVParams:
+    """Params of the seed's §IV-B scenario; overrides by knob name with dots as ``__``
+    (``uav_params(plant__h=0.5, plant__control__p0=5.0)``)."""
+    vals = complete({k.replace("__", "."): v for k, v in overrides.items()})
+    return make_params(vals, dtype)
+
+
+def check_uav_params(params: UAVParams, *, dt: float, capacity: int, batched: bool = False):
+    """Concrete checks before compiling; messages name the knob and the fix."""
+    from fpjax.validate import FpjaxInputError
+
+    flat, _ = jax.tree_util.tree_flatten_with_path(params)
+    for path, leaf in flat:
+        arr = np.asarray(leaf)
+        if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+            raise FpjaxInputError(f"UAV parameter {jax.tree_util.keystr(path)} is not finite: "
+                                  "every numeric setting must be a finite number")
+    h_cap = (capacity - 2) * dt
+    for name, h in (("plant.h", params.plant.h), ("plant.control.h", params.h_model)):
+        h = np.asarray(h)
+        if np.any(h < 0):
+            raise FpjaxInputError(f"{name} must be >= 0, got {h.min()}")
+        if np.any(h > h_cap + 1e-12):
+            raise FpjaxInputError(f"{name} = {h.max():g} s is beyond the delay buffer ({h_cap:g} s "
+                                  f"at dt = {dt:g}): raise h_max to at least {h.max():g}")
+    checks = (("plant.control.p0", params.observer.p0, "the observer poles sit at -p0"),
+              ("plant.control.rate_tau", params.rate_tau, "the rate filter's time constant"),
+              ("sim.bound", params.bound, "the divergence bound"),
+              ("plant.Ixx/Iyy/Izz", params.plant.f.inertia, "inertias"),
+              ("plant.g", params.plant.f.g, "gravity"))
+    for name, v, what in checks:
+        if np.any(np.asarray(v) <= 0):
+            raise FpjaxInputError(f"{name} must be > 0 ({what}), got {np.asarray(v).min()}")
+    if np.any(np.asarray(params.plant.f.thrust_gain) <= 0):
+        raise FpjaxInputError("plant.mass_rel must be > -1 (true mass = (1 + mass_rel) m̂)")
+    if np.any(np.asarray(params.plant.f.torque_gain) <= 0):
+        raise FpjaxInputError("plant.inertia_rel must be > -1 (true I = (1 + inertia_rel) Î)")
+    tf = np.asarray(params.tail_fraction)
+    if np.any((tf <= 0) | (tf > 1)):
+        raise FpjaxInputError(f"sim.tail_fraction must lie in (0, 1], got {tf}")
