@@ -1,0 +1,5 @@
+# PI gains and the disturbance-predictor pole p0 (du, proposed).
+controller:
+  kp: {transform: log, init: null}
+  ki: {transform: log, init: null}
+  p0: {transform: log, init: null}
