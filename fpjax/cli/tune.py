@@ -24,6 +24,7 @@ from pathlib import Path
 
 import hydra
 import jax
+from hydra.core.hydra_config import HydraConfig
 import jax.numpy as jnp
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
@@ -195,7 +196,7 @@ def _scales(cfg, J0):
     return cap, tau
 
 
-def evaluate_mode(cfg, S):
+def evaluate_mode(cfg, S, out: Path):
     """The training objective at the config's values (common random numbers)."""
     from fpjax import tune as tu
 
@@ -215,7 +216,7 @@ def evaluate_mode(cfg, S):
     t0 = time.perf_counter()
     obj, (L, J, div) = f(vals, jax.random.PRNGKey(int(cfg.tune.seed)), data)
     obj = float(obj)
-    out = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
     rec = {"objective": obj, "values": {k: float(v) for k, v in S["init_vals"].items()},
            "n_diverged": int(np.sum(np.asarray(div))), "eval_s": time.perf_counter() - t0,
            "time": time.time()}
@@ -245,11 +246,11 @@ def tuned_yaml(cfg, scheme, values: dict, note: str) -> str:
             f"{scheme}\n\n{body}")
 
 
-def tune_mode(cfg, S):
+def tune_mode(cfg, S, out: Path):
     from fpjax import tune as tu
 
     dtype, specs = S["dtype"], S["specs"]
-    out = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
     prob = _problem(cfg, S["system"], specs, S["sampler"], dtype, cfg.T, cfg.tune.batch)
     steps = int(cfg.tune.steps)
     oc = cfg.tune.optimizer
@@ -381,21 +382,34 @@ def plots(out, hist, before, after, summ, cfg, scheme):
     plt.close(fig)
 
 
-def run_cfg(cfg: DictConfig):
-    S = setup(cfg)
+def _outdir() -> Path:
+    try:
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:
+        return Path("outputs/tune")
+
+
+def run_cfg(cfg: DictConfig, out: Path | None = None):
+    """Run one ``fpjax-tune`` job on a composed config; returns the objective (a float)."""
     mode = str(cfg.get("mode", "tune"))
-    if mode == "evaluate":
-        return evaluate_mode(cfg, S)
-    if mode != "tune":
+    if mode not in ("tune", "evaluate"):
         raise FpjaxInputError(f"mode={mode} is unknown; use mode=tune or mode=evaluate")
-    return tune_mode(cfg, S)
+    try:
+        S = setup(cfg)
+    except KeyError as err:
+        raise FpjaxInputError(str(err)) from None
+    out = _outdir() if out is None else Path(out)
+    if mode == "evaluate":
+        return evaluate_mode(cfg, S, out)
+    return tune_mode(cfg, S, out)
 
 
 @hydra.main(version_base=None, config_path=config_dir(), config_name="tune")
-def main(cfg: DictConfig):
+def main(cfg: DictConfig) -> float:
+    """Hydra entry point; returns the objective (so sweepers can minimise it)."""
     try:
         return run_cfg(cfg)
-    except (FpjaxInputError, KeyError) as e:
+    except FpjaxInputError as e:
         fail(e)
 
 
