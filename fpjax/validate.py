@@ -99,3 +99,12 @@ def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
         if np.linalg.matrix_rank(Bm) < m:
             raise FpjaxInputError("model B must have full column rank (B⁺ = (BᵀB)⁻¹Bᵀ is used)")
     return n, m
+
+
+def check_values(values: dict, where: str = "") -> None:
+    """Every knob value finite (config keys in the message)."""
+    for key, val in values.items():
+        arr = np.asarray(val, dtype=float) if not isinstance(val, (int, np.integer)) else None
+        if arr is not None and not np.all(np.isfinite(arr)):
+            raise FpjaxInputError(f"{key} = {val!r}{where} is not a finite number: set {key} to a "
+                                  "finite value in the config or on the command line")

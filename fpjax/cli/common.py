@@ -107,6 +107,15 @@ def check_cfg(cfg: DictConfig, schemes: list[str]) -> None:
         raise FpjaxInputError(f"record_every={rec} must be >= 0 (0 records nothing)")
 
 
+def quiet_logs() -> None:
+    """Hydra sets the root logger to INFO; JAX's backend probing and matplotlib's font cache
+    are noise for a user."""
+    import logging
+
+    for name in ("jax", "jax._src.xla_bridge", "matplotlib", "absl"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
 def fail(err: Exception) -> None:
     """Print a user error and exit with status 2 (no traceback)."""
     print(f"fpjax: error: {err}", file=sys.stderr)

@@ -1,0 +1,62 @@
+# fpjax-sweep: robustness sweeps over any numeric setting (grids and Monte-Carlo), one vmap per
+# chunk. Ready studies live in sweeps/ (fpjax-sweep study=<name>); structural choices
+# (controller, plant, reference, controller.r, dt) go through Hydra multirun:
+#   fpjax-sweep study=mismatch -m controller=pi,fsa,lechappe,du,proposed
+defaults:
+  - plant: dcmotor
+  - controller: lechappe
+  - reference: sine
+  - disturbance: constant
+  - _self_
+  - override hydra/job_logging: stdout
+
+dt: 0.001            # controller step [s] (structural)
+T: 100.0             # horizon [s]
+h_max: 2.0           # delay-buffer capacity [s]: must cover every swept plant.h / controller.h
+dtype: float64       # or float32
+sim:
+  bound: 1.0e4       # |x| beyond this (or non-finite) marks a scenario diverged
+  tail_fraction: 0.3333333333333333
+
+sweep:
+  name: custom       # names the output directory
+  # Axes: nested by setting path, one spec each. Grids combine as a product:
+  #   values: [v1, v2, ...] | linspace: [lo, hi, n] | logspace: [lo, hi, n]  (geometric, lo, hi > 0)
+  # Monte-Carlo (sweep.samples draws per grid point, keyed by (seed, draw index, axis name)):
+  #   uniform: [lo, hi] | normal: [mean, std] | truncnormal: [mean, std, lo, hi] | loguniform: [lo, hi]
+  # Leaves: any scenario knob (plant.h, controller.h, plant.da_rel, plant.db_rel, disturbance.d,
+  # controller.kp/ki/lam/p0, reference.amp/omega/phase, reference.levels.<i>, plant.delay.amp,
+  # plant.delay.jitter, ...) and controller.h_ratio (ĥ = ratio · h). Example:
+  #   axes: {plant: {h: {linspace: [0.2, 2.0, 10]}}, controller: {h_ratio: {linspace: [0.5, 1.5, 11]}}}
+  axes: {}
+  samples: 0         # Monte-Carlo draws per grid point (>= 1 when an axis is a distribution)
+  seed: 0
+  chunk: 256         # scenarios per vmapped call (memory / cache size; does not change results)
+  progress: true
+  out: null          # output directory (default: Hydra's run dir, deterministic so a rerun resumes)
+
+report:
+  enabled: true      # write report.md + PNG figures when the sweep finishes
+  format: md         # md or html
+  metric: rms_e_tail # heat-map / worst-case metric
+  trajectories: 64   # scenarios re-run with recording for the e(t) bands (worst ones included)
+  worst: 6           # worst-case scenarios listed and plotted
+  record_every: null # trajectory decimation in steps (null: about 1000 samples over T)
+  overlay: null      # small_gain (p0 × Δb/b maps) or delay_margin (delay × gain maps)
+  marks: []          # points marked on 2-D maps: [{x: 10, y: 0.2, label: "seed's setting"}]
+  log_color: true    # heat-map colour on a log scale
+
+hydra:
+  run:
+    dir: outputs/sweep/${sweep.name}/${hydra.job.override_dirname}
+  sweep:
+    dir: multirun/sweep/${sweep.name}
+    subdir: ${hydra.job.override_dirname}
+  output_subdir: null   # the sweep writes its own config.yaml; nothing else lands in the directory
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [sweep.chunk, sweep.progress, sweep.out, report.enabled, report.format,
+                       report.metric, report.trajectories, report.worst, report.record_every,
+                       report.overlay, report.marks, report.log_color]

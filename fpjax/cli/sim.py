@@ -1,0 +1,231 @@
+"""``fpjax-sim``: one simulation, or several controllers side by side, from the Hydra CLI.
+
+Writes into Hydra's run directory: ``metrics.json`` (one entry per controller run, with the
+metric names of :data:`fpjax.simulate.METRIC_NAMES`), ``trajectory.npz`` (``t``, ``x``, ``u``,
+``x_r``, ``prediction``, ... with a leading run axis, and ``labels``), PNG figures and
+``summary.md``. Examples::
+
+    fpjax-sim                                   # [4] on the sine, Table II
+    fpjax-sim controller=proposed controller.r=1 controller.p0=2 reference=steps
+    fpjax-sim plant.h=1.2 controller.h=1.0 T=60 dt=0.002
+    fpjax-sim experiment=paper_dcmotor_sine     # the seed's Figs. 2-5 study
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import numpy as np
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from fpjax.cli.common import fail, plant_kind, quiet_logs, to_plain
+from fpjax.cli.paths import config_dir
+from fpjax.closed_loop import SCHEMES
+from fpjax.validate import FpjaxInputError, check_params, check_values
+
+OBSERVER_SCHEMES = tuple(k for k, s in SCHEMES.items() if s.predictor in ("sanz", "du"))
+PRED_NAMES = {"none": "x", "standard": "x_p", "lechappe": "X_p", "sanz": "X_p2", "du": "X_p3"}
+
+
+def plan_runs(cfg: DictConfig) -> list[dict]:
+    """The runs an invocation asks for: ``compare`` (or the one ``controller``) × ``variants``.
+
+    A variant ``{label, schemes: [...], controller: {...}, plant: {...}}`` re-runs the listed
+    schemes (default: the observer-based ones) with those overrides; schemes no variant names
+    run once with the base settings.
+    """
+    schemes = list(cfg.compare) if cfg.get("compare") else [str(cfg.controller.name)]
+    variants = list(cfg.variants) if cfg.get("variants") else []
+    runs = []
+    for scheme in schemes:
+        mine = [v for v in variants
+                if scheme in list(v.get("schemes", None) or OBSERVER_SCHEMES)]
+        for v in mine or [None]:
+            over = {"controller": {"name": scheme}}
+            label = scheme
+            if v is not None:
+                over["controller"].update(to_plain(v.get("controller", {})) or {})
+                if v.get("plant"):
+                    over["plant"] = to_plain(v.plant)
+                label = f"{scheme} [{v.label}]"
+            run_cfg = OmegaConf.merge(cfg, over)
+            runs.append({"scheme": scheme, "label": label, "cfg": run_cfg})
+    return runs
+
+
+def prepare(cfg: DictConfig):
+    """Validate every run (before compiling anything) and build its params."""
+    kind = plant_kind(cfg)
+    runs = plan_runs(cfg)
+    kind.check(cfg, [r["scheme"] for r in runs])
+    import jax.numpy as jnp
+
+    from fpjax.cli.common import capacity, dtype_of
+
+    dtype = dtype_of(cfg)
+    for run in runs:
+        rc = run["cfg"]
+        kind.check(rc, [run["scheme"]])
+        try:
+            values = kind.complete(kind.values(rc), rc)
+        except KeyError as err:
+            raise FpjaxInputError(str(err)) from None
+        check_values(values, f" (run {run['label']})")
+        params = kind.make_params(values, dtype)
+        check_params(params, dt=float(rc.dt), capacity=capacity(rc),
+                     names={"plant.h": "plant.h", "controller.h": "controller.h",
+                            "h_max": "h_max"})
+        run.update(values=values, params=params, dtype=jnp.dtype(dtype).name)
+    return kind, runs
+
+
+def _json_num(v):
+    v = np.asarray(v)
+    if v.dtype == bool:
+        return bool(v) if v.ndim == 0 else v.tolist()
+    out = [None if not math.isfinite(float(x)) else float(x) for x in v.ravel()]
+    return out[0] if len(out) == 1 else out
+
+
+def execute(cfg: DictConfig, outdir: Path, log=print) -> list[dict]:
+    """Run the planned simulations; write metrics.json, trajectory.npz, figures, summary.md."""
+    import jax
+
+    from fpjax.simulate import METRIC_NAMES
+
+    kind, runs = prepare(cfg)
+    rec = int(cfg.record_every)
+    T = float(cfg.T)
+    entries, traces = [], []
+    compiled = {}  # one program per structure (scheme, r, gain rule), reused across variants
+    for run in runs:
+        ct = run["cfg"].controller
+        key = (run["scheme"], int(ct.r), str(ct.gain_rule))
+        if key not in compiled:
+            system = kind.system(run["cfg"], run["scheme"])
+            compiled[key] = jax.jit(
+                lambda p, system=system: kind.simulate(system, p, T, record_every=rec))
+        fn = compiled[key]
+        t0 = time.perf_counter()
+        res = jax.block_until_ready(fn(run["params"]))
+        wall = time.perf_counter() - t0
+        met = {name: _json_num(getattr(res.metrics, name)) for name in METRIC_NAMES}
+        sch = SCHEMES[run["scheme"]]
+        settings = {k: (v if isinstance(v, (int, float)) else list(np.ravel(v).tolist()))
+                    for k, v in run["values"].items()}
+        settings.update({"controller.r": int(run["cfg"].controller.r),
+                         "controller.gain_rule": str(run["cfg"].controller.gain_rule),
+                         "dt": float(cfg.dt), "T": T, "dtype": run["dtype"]})
+        entries.append({"label": run["label"], "controller": run["scheme"],
+                        "description": sch.description, "settings": settings,
+                        "metrics": met, "wall_s": round(wall, 3)})
+        log(f"{run['label']:<34} " + "  ".join(
+            f"{k}={_fmt(met[k])}" for k in ("rms_e_tail", "rms_e1_tail", "diverged",
+                                            "t_diverge")))
+        traces.append(res.trace)
+    out = {"experiment": cfg.get("name", None), "plant": str(cfg.plant.name),
+           "reference": str(cfg.reference.name), "metric_names": list(METRIC_NAMES),
+           "runs": entries}
+    outdir.mkdir(parents=True, exist_ok=True)
+    (outdir / "metrics.json").write_text(json.dumps(out, indent=2))
+    if rec:
+        _write_trajectories(outdir, runs, entries, traces, cfg)
+    _write_summary(outdir, cfg, entries)
+    return entries
+
+
+def _fmt(v):
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return str(v)
+    if isinstance(v, list):
+        return "[" + ",".join(_fmt(x) for x in v) + "]"
+    return f"{v:.4g}"
+
+
+def _write_trajectories(outdir, runs, entries, traces, cfg):
+    tr0 = traces[0]
+    t = np.asarray(tr0.t)
+    arr = lambda name: np.stack([np.asarray(getattr(tr, name)) for tr in traces])  # noqa: E731
+    np.savez_compressed(
+        outdir / "trajectory.npz", t=t, x=arr("x"), u=arr("u"), x_r=arr("x_r"),
+        x_r_ahead=arr("x_r_ahead"), x_r_delayed=arr("x_r_delayed"), prediction=arr("X"),
+        prediction_base=arr("P"), d1=arr("d1"), d1hat=arr("dhat"), h=arr("h"),
+        labels=np.array([e["label"] for e in entries]))
+    if not cfg.get("plots", True):
+        return
+    from fpjax import plots
+
+    prun = []
+    for run, e, tr in zip(runs, entries, traces):
+        sch = SCHEMES[run["scheme"]]
+        x, xr = np.asarray(tr.x)[:, 0], np.asarray(tr.x_r)[:, 0]
+        td = e["metrics"]["t_diverge"]
+        prun.append({
+            "title": f"{e['label']}: {sch.description}" + (
+                f"  — DIVERGED at t = {td:.2f} s" if e["metrics"]["diverged"] else ""),
+            "x": x, "x_r": xr, "x_r_ahead": np.asarray(tr.x_r_ahead)[:, 0],
+            "prediction": np.asarray(tr.X)[:, 0], "pred_name": PRED_NAMES[sch.predictor],
+            "preview": sch.preview, "e": x - xr,
+            "e1": x - np.asarray(tr.x_r_delayed)[:, 0], "u": np.asarray(tr.u)[:, 0],
+            "d1": np.asarray(tr.d1)[:, 0], "dhat": np.asarray(tr.dhat)[:, 0],
+            "uses_observer": run["scheme"] in OBSERVER_SCHEMES,
+            "t_diverge": td if e["metrics"]["diverged"] else None,
+            "h_model": float(run["values"].get("controller.h", run["values"]["plant.h"]))})
+    plots.tracking_figure(t, prun, outdir / "tracking.png")
+    plots.error_figure(t, prun, outdir / "errors.png")
+    plots.disturbance_figure(t, prun, outdir / "disturbance.png", lambda r: r["h_model"])
+    plots.input_figure(t, prun, outdir / "input.png")
+
+
+def _write_summary(outdir, cfg, entries):
+    lines = [f"# fpjax-sim: {cfg.get('name') or 'simulation'}", "",
+             f"plant `{cfg.plant.name}`, reference `{cfg.reference.name}`, dt = {cfg.dt} s, "
+             f"T = {cfg.T} s, tail = last {float(cfg.sim.tail_fraction):.3g} of the horizon", "",
+             "| run | rms_e_tail | rms_e1_tail | max_abs_e_tail | iae | diverged | t_diverge |",
+             "|---|---|---|---|---|---|---|"]
+    for e in entries:
+        m = e["metrics"]
+        lines.append(f"| {e['label']} | " + " | ".join(_fmt(m[k]) for k in (
+            "rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae", "diverged", "t_diverge"))
+            + " |")
+    if cfg.get("notes"):
+        lines += ["", str(cfg.notes).strip()]
+    (outdir / "summary.md").write_text("\n".join(lines) + "\n")
+
+
+def _outdir() -> Path:
+    try:
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:
+        return Path("outputs/sim")
+
+
+@hydra.main(version_base=None, config_path=config_dir(), config_name="sim")
+def main(cfg: DictConfig) -> float:
+    """Hydra entry point. Returns the first run's rms_e_tail (for sweepers)."""
+    quiet_logs()
+    outdir = _outdir()
+    try:
+        if str(cfg.plant.get("kind", "scalar")) == "uav":
+            from fpjax.cli.uav import run_uav_experiment
+
+            entries = run_uav_experiment(cfg, outdir)
+        else:
+            entries = execute(cfg, outdir)
+    except FpjaxInputError as err:
+        fail(err)
+    print(f"results in {outdir}", file=sys.stderr)
+    first = entries[0]["metrics"]["rms_e_tail"] if entries else None
+    first = first[0] if isinstance(first, list) else first
+    return float("nan") if first is None else float(first)
+
+
+if __name__ == "__main__":
+    main()

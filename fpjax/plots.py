@@ -1,0 +1,110 @@
+"""Figures of single simulations (the seed's Figs. 2-5 equivalents). Matplotlib, no Hydra."""
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _until(run, t):
+    """Samples before divergence (a frozen scenario's tail is not physics)."""
+    td = run.get("t_diverge")
+    if td is None or not np.isfinite(td):
+        return slice(None)
+    return slice(0, int(np.searchsorted(t, td)))
+
+
+def _grid(n):
+    fig, axes = plt.subplots(n, 1, figsize=(9, 2.6 * n), sharex=True, squeeze=False)
+    return fig, axes[:, 0]
+
+
+def tracking_figure(t, runs, path, unit="r/min"):
+    """Per run: the prediction against the reference it is compared with, and the state.
+    (Figs. 2(a), 3(a), 4(a): W_p vs ω_r for [4]; X_p2 vs ω_r(t+h) for the proposed scheme.)"""
+    fig, axes = _grid(len(runs))
+    for ax, run in zip(axes, runs):
+        s = _until(run, t)
+        ax.plot(t[s], run["x_r"][s], "k--", lw=1.2, label="x_r(t)")
+        if run["preview"]:
+            ax.plot(t[s], run["x_r_ahead"][s], ":", color="0.4", lw=1.2, label="x_r(t+ĥ)")
+        ax.plot(t[s], run["prediction"][s], color="tab:orange", lw=1.0,
+                label=f"prediction {run['pred_name']}")
+        ax.plot(t[s], run["x"][s], color="tab:blue", lw=1.2, label="x(t)")
+        ax.set_ylabel(unit)
+        ax.set_title(run["title"], fontsize=10)
+        ax.legend(loc="best", fontsize=8, ncol=4)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def error_figure(t, runs, path, unit="r/min"):
+    """e = x - x_r(t) and e1 = x - x_r(t-h) per run (Fig. 3(b), 4(b)): Prop. 1 shows as e1
+    small / e large for [4] on a moving reference; Prop. 2 as e small for the proposed one."""
+    fig, axes = _grid(len(runs))
+    for ax, run in zip(axes, runs):
+        s = _until(run, t)
+        ax.plot(t[s], run["e"][s], color="tab:red", lw=1.0, label="e = x - x_r(t)")
+        ax.plot(t[s], run["e1"][s], color="tab:green", lw=1.0, label="e1 = x - x_r(t-h)")
+        ax.axhline(0, color="k", lw=0.5)
+        # scale to the settled part (after the first third): the start-up transient is clipped
+        late = np.zeros(len(t), bool)
+        late[s] = True
+        late &= t >= t[-1] / 3
+        if late.any():
+            lim = np.max(np.abs(np.concatenate([run["e"][late], run["e1"][late]])))
+            if np.isfinite(lim) and lim > 0:
+                ax.set_ylim(-1.6 * lim, 1.6 * lim)
+        ax.set_ylabel(unit)
+        ax.set_title(run["title"], fontsize=10)
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def disturbance_figure(t, runs, path, h_of_run):
+    """d1(t) against the prediction d̂1(t+ĥ) made ĥ earlier (Fig. 5, top), for the runs that
+    predict the disturbance. The prediction is drawn at the time it is meant for."""
+    runs = [r for r in runs if r["uses_observer"]]
+    if not runs:
+        return False
+    fig, axes = _grid(len(runs))
+    for ax, run in zip(axes, runs):
+        s = _until(run, t)
+        ax.plot(t[s], run["d1"][s], "k", lw=1.2, label="d1(t)")
+        ax.plot(t[s] + h_of_run(run), run["dhat"][s], color="tab:purple", lw=1.0,
+                label="d̂1 predicted for t (made at t-ĥ)")
+        lim = np.nanpercentile(np.abs(run["d1"][s]), 99) if len(t[s]) else 1.0
+        if np.isfinite(lim) and lim > 0:
+            ax.set_ylim(-2.5 * lim, 2.5 * lim)
+        ax.set_title(run["title"], fontsize=10)
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def input_figure(t, runs, path):
+    """The control input u(t) per run (Fig. 5, bottom)."""
+    fig, axes = _grid(len(runs))
+    for ax, run in zip(axes, runs):
+        s = _until(run, t)
+        ax.plot(t[s], run["u"][s], color="tab:brown", lw=1.0)
+        ax.set_ylabel("u")
+        ax.set_title(run["title"], fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
