@@ -195,6 +195,7 @@ class CtrlCoeffs(NamedTuple):
     f: jnp.ndarray
     obs: object
     alpha: jnp.ndarray  # e^{-dt/rate_tau}
+    beta: jnp.ndarray  # first-order-hold weight 1 - rate_tau (1 - alpha) / dt
 
 
 class CtrlState(NamedTuple):
@@ -209,6 +210,8 @@ class CtrlState(NamedTuple):
     U1_prev: jnp.ndarray  # ()
     lp1: jnp.ndarray  # (3,) low-passed η_d
     lp2: jnp.ndarray  # (3,) low-passed η_d' estimate
+    eta_d_prev: jnp.ndarray  # (3,) η_d of step k-1
+    rate_prev: jnp.ndarray  # (3,) η_d' estimate of step k-1
 
 
 class CtrlOut(NamedTuple):
@@ -243,7 +246,8 @@ def uav_controller(scheme: str, dt: float, capacity: int, *, r: int = 2,
         N, f = split_delay(p.h_model, dt)
         co = obs.discretise(p.observer, jnp.zeros((1, 1), dtype), jnp.ones((1, 1), dtype),
                             p.h_model, f)
-        return CtrlCoeffs(N, f, co, jnp.exp(-dt / p.rate_tau))
+        alpha = jnp.exp(-dt / p.rate_tau)
+        return CtrlCoeffs(N, f, co, alpha, 1.0 - p.rate_tau * (1.0 - alpha) / dt)
 
     def init(c: CtrlCoeffs, p: UAVParams) -> CtrlState:
         x0 = p.plant.x0
@@ -255,7 +259,7 @@ def uav_controller(scheme: str, dt: float, capacity: int, *, r: int = 2,
         vel0 = jnp.concatenate([x0[3:6], x0[9:12]])
         Z0 = jax.vmap(obs.init, in_axes=(None, 0))(c.obs, vel0[:, None])
         return CtrlState(line.init(row), z6, z6, Z0, vel0, thrust_direction(x0[6:9]), z6, z6,
-                         U1h, z3, z3)
+                         U1h, z3, z3, z3, z3)
 
     def direct_sums(c: CtrlCoeffs, buf, k_last):
         """S0, S1 straight from the ring buffer (the row of step k_last has weight j = 1)."""
@@ -309,13 +313,17 @@ def uav_controller(scheme: str, dt: float, capacity: int, *, r: int = 2,
         phi_d = jnp.arcsin(jnp.clip((T[0] * sp - T[1] * cp) / U1, -1.0, 1.0))
         th_d = jnp.arctan2(T[0] * cp + T[1] * sp, T[2])
         eta_d = jnp.stack([phi_d, th_d, psi_d])
-        # η_d', η_d'' by two dirty derivatives (state reset to the signal at k = 0)
-        lp1 = jnp.where(k == 0, eta_d, s.lp1)
-        rate = (eta_d - lp1) / p.rate_tau
-        lp2 = jnp.where(k == 0, rate, s.lp2)
-        accd = (rate - lp2) / p.rate_tau
-        lp1n = c.alpha * lp1 + (1.0 - c.alpha) * eta_d
-        lp2n = c.alpha * lp2 + (1.0 - c.alpha) * rate
+        # η_d', η_d'' by two dirty derivatives s/(τs+1), each advanced exactly with the signal
+        # linear between samples (a ZOH would bias the rate by ≈ dt/(2τ)); reset at k = 0
+        def dirty(lp, y_prev, y):
+            lp = c.alpha * lp + (1.0 - c.alpha) * y_prev + c.beta * (y - y_prev)
+            return lp, (y - lp) / p.rate_tau
+
+        first = k == 0
+        lp1n, rate = dirty(s.lp1, s.eta_d_prev, eta_d)
+        lp1n, rate = jnp.where(first, eta_d, lp1n), jnp.where(first, 0.0, rate)
+        lp2n, accd = dirty(s.lp2, s.rate_prev, rate)
+        lp2n, accd = jnp.where(first, rate, lp2n), jnp.where(first, 0.0, accd)
         etad_d, etad_dd = p.rate_ff * rate, p.rate_ff * accd
         # attitude loop (the setpoint computed at t is the target for t + ĥ)
         tau_c = (-gn.k2p * (Xq[3:] - eta_d) - gn.k2d * (Xv[3:] - etad_d) + etad_dd
@@ -323,7 +331,7 @@ def uav_controller(scheme: str, dt: float, capacity: int, *, r: int = 2,
         u_axis = jnp.concatenate([a_c, tau_c])
         U = jnp.concatenate([U1[None], tau_c])
         X = jnp.concatenate([Xq[:3], Xv[:3], Xq[3:], Xv[3:]])
-        new = CtrlState(buf, S0, S1, Z, vel, dir_now, dhat, u_axis, U1, lp1n, lp2n)
+        new = CtrlState(buf, S0, S1, Z, vel, dir_now, dhat, u_axis, U1, lp1n, lp2n, eta_d, rate)
         return new, CtrlOut(U, X, dhat, eta_d, pd)
 
     return r, discretise, init, step
@@ -401,6 +409,18 @@ def uav_loop(scheme: str, *, dt: float, capacity: int, substeps: int = 1, r: int
 # ---------------------------------------------------------------------------------------------
 # Simulation with online per-axis metrics (position x, y, z)
 # ---------------------------------------------------------------------------------------------
+def freeze_state(old: UAVState, new: UAVState, stop) -> UAVState:
+    """Keep ``old`` where ``stop`` (a diverged scenario), except the two ring buffers: selecting
+    a whole buffer each step is an XLA copy of it, and once every small state is frozen what the
+    buffers receive no longer reaches any metric."""
+    keep = lambda a, b: jnp.where(stop, a, b)  # noqa: E731
+    tm = jax.tree_util.tree_map
+    plant = new.plant._replace(x=keep(old.plant.x, new.plant.x))
+    ctrl = tm(keep, old.ctrl._replace(buf=()), new.ctrl._replace(buf=()))._replace(
+        buf=new.ctrl.buf)
+    return UAVState(plant, ctrl)
+
+
 def simulate_uav(system: UAVLoop, params: UAVParams, T: float, *, record_every: int = 0,
                  checkpoint_every: int = 0) -> Result:
     """Simulate one UAV scenario for ``T`` seconds; metrics per position axis (x, y, z) with
@@ -424,8 +444,7 @@ def simulate_uav(system: UAVLoop, params: UAVParams, T: float, *, record_every: 
         bad = (~jnp.all(jnp.isfinite(out.x_next)) | ~jnp.all(jnp.isfinite(out.u))
                | jnp.any(jnp.abs(out.x_next) > bound))
         live = ~acc.diverged
-        state = jax.tree_util.tree_map(lambda a, b: jnp.where(acc.diverged | bad, a, b),
-                                       state, new_state)
+        state = freeze_state(state, new_state, acc.diverged | bad)
         p = out.x[:3]
         e = p - out.x_r
         e1 = p - out.x_r_delayed
@@ -491,12 +510,13 @@ DEFAULTS = {
     "plant.reference.y_omega": 0.05 * math.pi, "plant.reference.y_phase": 0.0,
     "plant.reference.z": 10.0,
     "plant.control.k1p": 0.3, "plant.control.k1d": 1.0, "plant.control.k2p": 6.0,
-    "plant.control.k2d": 3.0, "plant.control.p0": 10.0, "plant.control.rate_ff": 1.0,
-    "plant.control.rate_tau": 0.05,
+    "plant.control.k2d": 3.0, "plant.control.rate_ff": 1.0, "plant.control.rate_tau": 0.05,
+    "controller.p0": 10.0,
     "sim.bound": 1.0e3, "sim.tail_fraction": 1.0 / 3.0,
 }
-# plant.control.h (the model delay ĥ) defaults to plant.h when absent
-KNOBS = tuple(DEFAULTS) + ("plant.control.h",)
+# controller.h (the model delay ĥ) defaults to plant.h when absent; controller.h and
+# controller.p0 share the scalar plants' names (the controller group's ĥ = ${plant.h}, p0)
+KNOBS = tuple(DEFAULTS) + ("controller.h",)
 
 
 def complete(values) -> dict:
@@ -512,10 +532,10 @@ def complete(values) -> dict:
 def make_params(values, dtype=jnp.float64) -> UAVParams:
     """:class:`UAVParams` of one scenario from knob values (jnp only; vmap it for a batch).
 
-    ``values`` must be :func:`complete`; ``plant.control.h`` absent means ĥ = h."""
+    ``values`` must be :func:`complete`; ``controller.h`` absent means ĥ = h."""
     g = lambda k: jnp.asarray(values[k], dtype)  # noqa: E731
     h = g("plant.h")
-    hm = g("plant.control.h") if "plant.control.h" in values else h
+    hm = g("controller.h") if "controller.h" in values else h
     grav = g("plant.g")
     inertia = jnp.stack([g("plant.Ixx"), g("plant.Iyy"), g("plant.Izz")])
     one_ir = 1.0 + g("plant.inertia_rel")
@@ -533,7 +553,7 @@ def make_params(values, dtype=jnp.float64) -> UAVParams:
                  jnp.stack([g(rf + "x_phase"), g(rf + "y_phase"), z]))
     ct = "plant.control."
     gains = UAVGains(g(ct + "k1p"), g(ct + "k1d"), g(ct + "k2p"), g(ct + "k2d"))
-    return UAVParams(plant, hm, grav, gains, ObserverParams(g(ct + "p0")), ref,
+    return UAVParams(plant, hm, grav, gains, ObserverParams(g("controller.p0")), ref,
                      g(ct + "rate_ff"), g(ct + "rate_tau"), g("sim.bound"),
                      g("sim.tail_fraction"))
 
@@ -547,7 +567,7 @@ def make_batch(columns, dtype=jnp.float64) -> UAVParams:
 
 def uav_params(dtype=jnp.float64, **overrides) -> UAVParams:
     """Params of the seed's §IV-B scenario; overrides by knob name with dots as ``__``
-    (``uav_params(plant__h=0.5, plant__control__p0=5.0)``)."""
+    (``uav_params(plant__h=0.5, controller__p0=5.0)``)."""
     vals = complete({k.replace("__", "."): v for k, v in overrides.items()})
     return make_params(vals, dtype)
 
@@ -563,14 +583,14 @@ def check_uav_params(params: UAVParams, *, dt: float, capacity: int, batched: bo
             raise FpjaxInputError(f"UAV parameter {jax.tree_util.keystr(path)} is not finite: "
                                   "every numeric setting must be a finite number")
     h_cap = (capacity - 2) * dt
-    for name, h in (("plant.h", params.plant.h), ("plant.control.h", params.h_model)):
+    for name, h in (("plant.h", params.plant.h), ("controller.h", params.h_model)):
         h = np.asarray(h)
         if np.any(h < 0):
             raise FpjaxInputError(f"{name} must be >= 0, got {h.min()}")
         if np.any(h > h_cap + 1e-12):
             raise FpjaxInputError(f"{name} = {h.max():g} s is beyond the delay buffer ({h_cap:g} s "
                                   f"at dt = {dt:g}): raise h_max to at least {h.max():g}")
-    checks = (("plant.control.p0", params.observer.p0, "the observer poles sit at -p0"),
+    checks = (("controller.p0", params.observer.p0, "the observer poles sit at -p0"),
               ("plant.control.rate_tau", params.rate_tau, "the rate filter's time constant"),
               ("sim.bound", params.bound, "the divergence bound"),
               ("plant.Ixx/Iyy/Izz", params.plant.f.inertia, "inertias"),
