@@ -28,12 +28,11 @@ sweep:
   # controller.kp/ki/lam/p0, reference.amp/omega/phase, reference.levels.<i>, plant.delay.amp,
   # plant.delay.jitter, ...) and controller.h_ratio (ĥ = ratio · h). Example:
   #   axes: {plant: {h: {linspace: [0.2, 2.0, 10]}}, controller: {h_ratio: {linspace: [0.5, 1.5, 11]}}}
-  axes: {}
+  axes: null         # null: no axis (one scenario); set sweep.axes={...} or +sweep.axes.<path>.<spec>=...
   samples: 0         # Monte-Carlo draws per grid point (>= 1 when an axis is a distribution)
   seed: 0
   chunk: 256         # scenarios per vmapped call (memory / cache size; does not change results)
   progress: true
-  out: null          # output directory (default: Hydra's run dir, deterministic so a rerun resumes)
 
 report:
   enabled: true      # write report.md + PNG figures when the sweep finishes
@@ -46,6 +45,8 @@ report:
   marks: []          # points marked on 2-D maps: [{x: 10, y: 0.2, label: "seed's setting"}]
   log_color: true    # heat-map colour on a log scale
 
+# Output: Hydra's run dir, deterministic (study name + overrides) so that rerunning the same
+# command resumes it; choose another with hydra.run.dir=... (hydra.sweep.dir=... for -m).
 hydra:
   run:
     dir: outputs/sweep/${sweep.name}/${hydra.job.override_dirname}
@@ -57,6 +58,6 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [sweep.chunk, sweep.progress, sweep.out, report.enabled, report.format,
+        exclude_keys: [sweep.chunk, sweep.progress, report.enabled, report.format,
                        report.metric, report.trajectories, report.worst, report.record_every,
                        report.overlay, report.marks, report.log_color]

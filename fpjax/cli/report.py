@@ -1,0 +1,48 @@
+"""``fpjax-report <dir>``: one report of a finished sweep, or of every job of a Hydra multirun
+side by side (controllers, observer orders, references...).
+
+    fpjax-report multirun/sweep/mismatch                # -> multirun/sweep/mismatch/report.md
+    fpjax-report outputs/sweep/mc_table2 --metric rms_e1_tail --format html
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="fpjax-report", description=__doc__.split("\n\n")[0])
+    ap.add_argument("dir", help="a sweep directory, or a multirun directory holding several")
+    ap.add_argument("--out", default=None, help="where to write the report (default: dir)")
+    ap.add_argument("--metric", default=None, help="heat-map / worst-case metric "
+                    "(default: the sweep's report.metric)")
+    ap.add_argument("--format", default="md", choices=("md", "html"))
+    ap.add_argument("--overlay", default=None, choices=("small_gain", "delay_margin", "none"))
+    args = ap.parse_args(argv)
+    from fpjax import report
+
+    root = Path(args.dir)
+    if not root.is_dir():
+        print(f"fpjax: error: {root} is not a directory", file=sys.stderr)
+        return 2
+    jobs = report.find_jobs(root)
+    if not jobs:
+        print(f"fpjax: error: no finished sweep (manifest.json + results.npz) under {root}: run "
+              "fpjax-sweep first, or let an interrupted one finish by rerunning it",
+              file=sys.stderr)
+        return 2
+    overlay = None if args.overlay in (None,) else (False if args.overlay == "none"
+                                                     else args.overlay)
+    try:
+        path = report.build_report(jobs, Path(args.out or root), fmt=args.format,
+                                   metric=args.metric, overlay=overlay)
+    except KeyError as err:
+        print(f"fpjax: error: {err.args[0]}", file=sys.stderr)
+        return 2
+    print(f"{len(jobs)} job(s) -> {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,323 @@
+"""``fpjax-sweep``: delay-robustness sweeps and Monte-Carlo studies from the Hydra CLI.
+
+A sweep config (``configs/sweep.yaml``, or a ready study in ``sweeps/`` picked with
+``study=<name>``) declares axes over numeric settings; every scenario is one row of
+``results.csv`` / ``results.npz``. Numeric axes are vectorised in one process (``vmap`` over
+chunks of ``sweep.chunk`` scenarios, one compile); structural choices go through multirun::
+
+    fpjax-sweep study=mismatch -m controller=pi,fsa,lechappe,du,proposed
+    fpjax-sweep study=mc_table2 -m reference=sine,steps
+    fpjax-sweep study=dp_map -m controller.r=0,1,2
+    fpjax-sweep 'sweep.axes={plant: {h: {linspace: [0.5, 1.5, 11]}}}' T=20
+    fpjax-report multirun/sweep/mismatch          # one side-by-side report of all jobs
+
+The output directory is deterministic (study name + overrides), and every chunk is written
+atomically: rerun an interrupted command and it resumes; rerun a finished one and nothing
+happens. Files: ``config.yaml`` (resolved), ``manifest.json``, ``chunks/``, ``results.csv``,
+``results.npz``, ``summary.json``, ``traj.npz`` (recorded subsample), ``report.md`` + PNGs.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import numpy as np
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from fpjax.cli.common import capacity, dtype_of, fail, plant_kind, to_plain, varying_delay
+from fpjax.cli.paths import config_dir, sweeps_dir
+from fpjax.validate import FpjaxInputError
+
+# Settings that do not change a sweep's rows (left out of its fingerprint).
+NON_RESULT_KEYS = ("chunk", "progress")
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def plan(cfg: DictConfig) -> dict:
+    """Everything a sweep needs, validated on concrete values before anything compiles."""
+    import jax
+    from fpjax import sweep as sw
+    from fpjax.validate import check_values
+
+    kind = plant_kind(cfg)
+    scheme = str(cfg.controller.name)
+    tree = to_plain(cfg.sweep.get("axes", None)) or {}
+    if not isinstance(tree, dict):
+        raise FpjaxInputError(f"sweep.axes must be a mapping of setting paths to specs, got "
+                              f"{tree!r}")
+    names = [n for n, _ in sw._flatten_specs(tree)]
+    if any(n in sw.VARYING_DELAY_KNOBS for n in names) and not varying_delay(cfg):
+        if cfg.plant.get("delay", None) is None:
+            raise FpjaxInputError(f"axes {names} vary the delay in time, but plant "
+                                  f"{cfg.plant.get('name')} has no plant.delay section")
+        # a delay-profile axis needs the loop built with a time-varying delay
+        OmegaConf.update(cfg, "plant.delay.varying", True)
+        _log("fpjax-sweep: a plant.delay.* axis is present: plant.delay.varying=true")
+    kind.check(cfg, [scheme])
+    if scheme not in kind.schemes:
+        raise FpjaxInputError(f"controller={scheme} is not available for plant kind {kind.name}")
+    try:
+        base = kind.complete(kind.values(cfg), cfg)
+    except KeyError as err:
+        raise FpjaxInputError(str(err).strip('"')) from None
+    check_values(base)
+    vec = {k: int(np.size(v)) for k, v in base.items()
+           if np.ndim(v) == 1 or isinstance(v, (list, tuple))}
+    axes = sw.parse_axes(tree, kind.knobs, vec)
+    samples = int(cfg.sweep.get("samples", 0) or 0)
+    seed = int(cfg.sweep.get("seed", 0) or 0)
+    dsg = sw.design(axes, samples, seed)
+    follow = {}
+    ct = cfg.controller
+    if "h" in ct and OmegaConf.is_interpolation(ct, "h"):
+        follow["controller.h"] = "plant.h"  # the config says ĥ = ${plant.h}
+    cols = sw.knob_columns(dsg, base, follow=follow, vector_knobs=tuple(vec),
+                           jitter_seed=varying_delay(cfg))
+    for ax in axes:
+        if not np.all(np.isfinite(dsg.columns[ax.name])):
+            raise FpjaxInputError(f"sweep axis {ax.name} produced non-finite values")
+    dt, cap = float(cfg.dt), capacity(cfg)
+    sw.check_delays(dsg, cols, dt=dt, capacity=cap)
+    dtype = dtype_of(cfg)
+    # Build the whole batch eagerly (no compile of the loop) and check it like fpjax-sim does.
+    params = jax.vmap(lambda c: kind.make_params(c, dtype))(cols)
+    checker = getattr(kind, "check_batch", None)
+    if checker is not None:
+        checker(params, cfg)
+    elif kind.name == "scalar":
+        from fpjax.validate import check_params
+
+        check_params(params, dt=dt, capacity=cap, batched=True)
+    T = float(cfg.T)
+    chunk = int(cfg.sweep.get("chunk", 256))
+    if chunk < 1:
+        raise FpjaxInputError(f"sweep.chunk={chunk} must be >= 1")
+    resolved = to_plain(cfg)
+    ident = {k: v for k, v in resolved.items() if k not in ("report", "hydra")}
+    ident["sweep"] = {k: v for k, v in ident["sweep"].items() if k not in NON_RESULT_KEYS}
+    return {"kind": kind, "scheme": scheme, "design": dsg, "columns": cols, "T": T, "dt": dt,
+            "dtype": dtype, "chunk": chunk, "resolved": resolved,
+            "fingerprint": sw.fingerprint(ident)}
+
+
+def _metric_table(kind, out: dict) -> dict:
+    """Flatten per-component metrics: ``name`` for one output, ``name.<output>`` for several."""
+    from fpjax.simulate import METRIC_NAMES
+
+    names = tuple(getattr(kind, "output_names", ("x",)))
+    table = {}
+    order = list(METRIC_NAMES) + ["effort"]
+    for k in sorted(out, key=lambda k: order.index(k) if k in order else len(order)):
+        v = out[k]
+        v = np.asarray(v)
+        if v.ndim == 2 and v.shape[1] == 1:
+            table[k] = v[:, 0]
+        elif v.ndim == 2:
+            for i in range(v.shape[1]):
+                sub = names[i] if k != "effort" and i < len(names) else str(i)
+                table[f"{k}.{sub}"] = v[:, i]
+        else:
+            table[k] = v
+    return table
+
+
+def _batch_fn(kind, system, T, dtype, record_every=0):
+    import jax
+
+    from fpjax.simulate import METRIC_NAMES
+
+    def one(c):
+        res = kind.simulate(system, kind.make_params(c, dtype), T, record_every=record_every)
+        if record_every:
+            return res.trace
+        out = {m: getattr(res.metrics, m) for m in METRIC_NAMES}
+        out["effort"] = res.acc.effort
+        return out
+
+    return jax.jit(jax.vmap(one))
+
+
+def _write_config(out: Path, resolved: dict) -> None:
+    from fpjax.sweep import atomic_write_text
+
+    atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(resolved)))
+
+
+def execute(cfg: DictConfig, out: Path, log=_log) -> dict:
+    """Run (or resume) the sweep of ``cfg`` into ``out``; returns its summary."""
+    from fpjax import sweep as sw
+
+    p = plan(cfg)
+    dsg, cols, kind = p["design"], p["columns"], p["kind"]
+    out = Path(out)
+    mpath = out / "manifest.json"
+    if mpath.exists():
+        old = json.loads(mpath.read_text())
+        if old.get("fingerprint") == p["fingerprint"] and old.get("complete"):
+            log(f"fpjax-sweep: {out} is complete (fingerprint {p['fingerprint']}): nothing to do")
+            return json.loads((out / "summary.json").read_text())
+    manifest = {"fingerprint": p["fingerprint"], "n_scenarios": dsg.n, "chunk": p["chunk"],
+                "controller": p["scheme"], "plant_kind": kind.name,
+                "axes": [{"name": a.name, "kind": a.kind, "args": list(a.args)}
+                         for a in dsg.axes],
+                "grid_shape": list(dsg.grid_shape), "samples": dsg.samples, "seed": dsg.seed,
+                "T": p["T"], "dt": p["dt"], "complete": False}
+    manifest = sw.open_manifest(out, manifest)
+    _write_config(out, p["resolved"])
+    chunk = int(manifest["chunk"])
+    steps = int(round(p["T"] / p["dt"]))
+    log(f"fpjax-sweep: {p['scheme']}: {dsg.n} scenarios × {steps} steps in chunks of {chunk} "
+        f"-> {out}")
+    system = kind.system(cfg, p["scheme"])
+    fn = _batch_fn(kind, system, p["T"], p["dtype"])
+    t0 = time.perf_counter()
+    raw = sw.run_chunks(out, fn, cols, chunk, progress=bool(cfg.sweep.get("progress", True)),
+                        log=log)
+    wall = time.perf_counter() - t0
+    table = {k: dsg.columns[k] for k in ("scenario", "grid", "draw")}
+    for ax in dsg.axes:
+        table[ax.name] = dsg.columns[ax.name]
+    for k in ("plant.h", "controller.h", "plant.delay.seed"):
+        if k in cols and k not in table and np.ndim(cols[k]) == 1 and np.unique(cols[k]).size > 1:
+            table[k] = cols[k]  # resolved knobs that vary (ĥ from h_ratio, jitter seeds)
+    metrics = _metric_table(kind, raw)
+    table.update(metrics)
+    sw.write_table(out, table)
+    rep = cfg.get("report", {}) or {}
+    metric_names = list(metrics)
+    summary = {"controller": p["scheme"], "plant": str(cfg.plant.get("name", kind.name)),
+               "reference": str(cfg.reference.get("name", "")), "fingerprint": p["fingerprint"],
+               **sw.summarize(table, metric_names),
+               "wall_s_this_run": round(wall, 3), "steps": steps,
+               "scenario_steps": int(dsg.n) * steps}
+    sw.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    n_traj = int(rep.get("trajectories", 64) or 0)
+    if n_traj > 0:
+        _trajectories(cfg, p, table, out, n_traj, rep, system, log)
+    if rep.get("enabled", True):
+        from fpjax import report
+
+        path = report.build_report([out], out, fmt=str(rep.get("format", "md")))
+        log(f"fpjax-sweep: report {path}")
+    manifest["complete"] = True
+    sw.atomic_write_text(mpath, json.dumps(manifest, indent=2, default=str))
+    fr = summary["failure_rate"]
+    log(f"fpjax-sweep: {p['scheme']}: {dsg.n} scenarios, failure rate {fr:.3g}, "
+        f"{wall:.1f} s this run; results in {out}")
+    return summary
+
+
+def _trajectories(cfg, p, table, out, n_traj, rep, system, log):
+    """Re-run a small subsample (the worst scenarios + a seeded random set) with recording."""
+    import jax
+
+    from fpjax import sweep as sw
+
+    metric = str(rep.get("metric", "rms_e_tail"))
+    if metric not in table:
+        raise FpjaxInputError(f"report.metric={metric} is not a metric; choose one of "
+                              f"{[k for k in table if k.split('.')[0] in _METRICS]}")
+    steps = int(round(p["T"] / p["dt"]))
+    rec = rep.get("record_every", None)
+    rec = max(1, steps // 1000) if rec in (None, 0) else int(rec)
+    idx = sw.subsample_indices(table, metric, n_traj, int(rep.get("worst", 6)),
+                               int(p["design"].seed))
+    tpath = out / "traj.npz"
+    tag = sw.fingerprint([p["fingerprint"], idx.tolist(), rec])
+    if tpath.exists():
+        with np.load(tpath) as z:
+            if "tag" in z.files and str(z["tag"]) == tag:
+                return
+    fn = _batch_fn(p["kind"], system, p["T"], p["dtype"], record_every=rec)
+    pad = np.concatenate([idx, np.full(n_traj - idx.size, idx[-1], int)]) if idx.size else idx
+    tr = fn({k: v[pad] for k, v in p["columns"].items()})
+    tr = jax.tree_util.tree_map(lambda a: np.asarray(a)[: idx.size], tr)
+    worst = sw.worst_indices(table, metric, int(rep.get("worst", 6)))
+    arrays = {"idx": idx, "worst": np.isin(idx, worst), "tag": np.asarray(tag),
+              "record_every": np.asarray(rec), "metric": np.asarray(metric)}
+    for f in ("t", "x", "x_r", "u", "h"):
+        if hasattr(tr, f):
+            arrays[f] = np.asarray(getattr(tr, f))
+    if "t" in arrays:
+        arrays["t"] = arrays["t"][0]
+    sw.atomic_savez(tpath, **arrays)
+    log(f"fpjax-sweep: recorded {idx.size} trajectories (every {rec} steps)")
+
+
+_METRICS = ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae", "ise", "t_diverge", "effort")
+
+
+def _outdir(cfg) -> Path:
+    try:
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:
+        return Path("outputs/sweep") / str(cfg.sweep.name)
+
+
+def _remove_if_empty(out: Path) -> None:
+    """Bad input writes nothing: remove the (empty) directory Hydra created for this job."""
+    try:
+        stop = Path.cwd().resolve()
+        d = out.resolve()
+        while d != stop and d.is_dir() and not any(d.iterdir()):
+            d.rmdir()
+            d = d.parent
+        # a multirun's top directory that holds only Hydra's multirun.yaml
+        if d.is_dir() and d != stop and [q.name for q in d.iterdir()] == ["multirun.yaml"]:
+            (d / "multirun.yaml").unlink()
+            d.rmdir()
+    except OSError:
+        pass
+
+
+@hydra.main(version_base=None, config_path=config_dir(), config_name="sweep")
+def _hydra_main(cfg: DictConfig) -> float:
+    out = _outdir(cfg)
+    try:
+        summary = execute(cfg, out)
+    except FpjaxInputError as err:
+        _remove_if_empty(out)
+        fail(err)
+    return float(summary["failure_rate"])
+
+
+def studies() -> list[str]:
+    return sorted(p.stem for p in Path(sweeps_dir()).glob("*.yaml"))
+
+
+def _argv(argv: list[str]) -> list[str]:
+    """``study=<name>`` selects a ready study of ``sweeps/`` as the primary config (it composes
+    configs/sweep.yaml through its defaults list); ``sweeps/`` joins the config search path."""
+    out, chosen = [], None
+    for a in argv:
+        m = re.fullmatch(r"\+?study=(.*)", a)
+        if m:
+            chosen = m.group(1)
+            if chosen not in studies():
+                fail(FpjaxInputError(f"study={chosen} is not a ready study; choose one of "
+                                     f"{studies()} (files in {sweeps_dir()})"))
+            out += ["--config-name", chosen]
+        else:
+            out.append(a)
+    if not any(a in ("--config-dir", "-cd") or a.startswith("--config-dir=") for a in out):
+        out = ["--config-dir", sweeps_dir()] + out
+    return out
+
+
+def main() -> None:
+    """Console entry point (``fpjax-sweep``)."""
+    sys.argv = [sys.argv[0]] + _argv(sys.argv[1:])
+    _hydra_main()
+
+
+if __name__ == "__main__":
+    main()

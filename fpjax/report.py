@@ -1,0 +1,668 @@
+"""Reports of finished sweeps: ``report.md`` (or ``.html``) with PNG figures. Matplotlib, no Hydra.
+
+:func:`build_report` takes one or more sweep directories (the jobs of a multirun: controllers,
+observer orders, references...) and puts them side by side:
+
+- 2-D grids: a heat-map of the chosen metric per job, divergent cells hatched, with optional
+  analytic overlays (``small_gain``: the bound ``|Δb/b| max_ω|G(jω)| < 1`` of the disturbance
+  predictor's inner loop, from :func:`fpjax.observer.observer_transfer`; ``delay_margin``: the
+  delay margin of the PI loop on the true plant) and marked points; with several jobs also one
+  panel overlaying every job's stability boundary;
+- 1-D grids: the metric and the failure rate against the axis;
+- Monte-Carlo: the CDF of each metric per job, 5/50/95 % bands of e(t) from the recorded random
+  subsample, and the worst scenarios listed with their parameters and plotted.
+"""
+from __future__ import annotations
+
+import html
+import json
+import math
+from pathlib import Path
+from typing import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import LogNorm, Normalize  # noqa: E402
+
+METRICS = ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae", "effort")
+GRID_KINDS = ("values", "linspace", "logspace")
+LABEL_KEYS = ("controller.name", "controller.r", "controller.p0", "controller.gain_rule",
+              "controller.lam", "reference.name", "plant.name", "disturbance.name", "dt", "T",
+              "dtype")
+COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+
+
+# ------------------------------------------------------------------------------------------
+# Loading
+# ------------------------------------------------------------------------------------------
+
+
+def _yaml(path: Path) -> dict:
+    from omegaconf import OmegaConf  # only to read the YAML the sweep wrote
+
+    return OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+
+
+def _get(d: dict, dotted: str, default=None):
+    for part in dotted.split("."):
+        if not isinstance(d, dict) or part not in d:
+            return default
+        d = d[part]
+    return d
+
+
+class Job:
+    """One finished sweep directory."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.manifest = json.loads((self.path / "manifest.json").read_text())
+        self.summary = json.loads((self.path / "summary.json").read_text())
+        self.cfg = _yaml(self.path / "config.yaml")
+        with np.load(self.path / "results.npz") as z:
+            self.table = {k: z[k] for k in z.files}
+        tp = self.path / "traj.npz"
+        self.traj = None
+        if tp.exists():
+            with np.load(tp) as z:
+                self.traj = {k: z[k] for k in z.files}
+        self.label = str(_get(self.cfg, "controller.name", "job"))
+
+    @property
+    def grid_axes(self):
+        return [a for a in self.manifest["axes"] if a["kind"] in GRID_KINDS]
+
+    @property
+    def mc_axes(self):
+        return [a for a in self.manifest["axes"] if a["kind"] not in GRID_KINDS]
+
+
+def find_jobs(root: Path) -> list[Path]:
+    """Sweep directories under ``root`` (itself, or the jobs of a multirun)."""
+    root = Path(root)
+    if (root / "manifest.json").exists():
+        return [root]
+    return sorted(p.parent for p in root.rglob("manifest.json")
+                  if (p.parent / "results.npz").exists())
+
+
+def _labels(jobs: Sequence[Job]) -> None:
+    """Label jobs by the settings that differ between them (controller first)."""
+    if len(jobs) < 2:
+        return
+    keys = []
+    for k in LABEL_KEYS:
+        vals = {json.dumps(_get(j.cfg, k), default=str) for j in jobs}
+        if len(vals) > 1:
+            keys.append(k)
+    for j in jobs:
+        parts = []
+        for k in keys:
+            v = _get(j.cfg, k)
+            parts.append(str(v) if k.endswith(".name") else f"{k.split('.')[-1]}={v}")
+        j.label = " · ".join(parts) or j.label
+    seen = {}
+    for j in jobs:  # identical labels (e.g. only an unlisted setting differs): number them
+        seen[j.label] = seen.get(j.label, 0) + 1
+        if seen[j.label] > 1:
+            j.label = f"{j.label} ({j.path.name})"
+
+
+# ------------------------------------------------------------------------------------------
+# Analytic overlays
+# ------------------------------------------------------------------------------------------
+
+
+def small_gain_bound(p0, r: int, h: float, rule: str = "binomial", omega=None):
+    """``1 / max_ω |G(jω)|`` per p0: the small-gain bound on ``|Δb/b|`` of the disturbance
+    predictor's inner loop ``1 + (Δb/b) G(s) e^{-sh}`` (methods.md §3)."""
+    from fpjax.observer import observer_transfer
+
+    omega = np.logspace(-3, 3.5, 3000) if omega is None else omega
+    return np.array([1.0 / np.max(np.abs(observer_transfer(omega, r, float(p), h, rule)))
+                     for p in np.atleast_1d(p0)])
+
+
+def pi_delay_margin(kp, ki, a: float, b: float, omega=None):
+    """Delay margin of ``u = -(kp + ki/s) e`` on ``x' = a x + b u(t-h)`` (NumPy): the smallest
+    ``h`` with ``1 + L0(jω) e^{-jωh} = 0``, ``L0 = (kp + ki/(jω)) b/(jω - a)``, over the
+    crossovers ``|L0(jω)| = 1``; ``inf`` without a crossover (stable for every delay). Valid
+    where the delay-free loop is stable."""
+    omega = np.logspace(-4, 4, 40000) if omega is None else omega
+    out = []
+    for k_p, k_i in np.broadcast(np.atleast_1d(kp), np.atleast_1d(ki)):
+        L0 = (k_p + k_i / (1j * omega)) * b / (1j * omega - a)
+        mag = np.abs(L0) - 1.0
+        idx = np.nonzero(np.sign(mag[:-1]) != np.sign(mag[1:]))[0]
+        best = np.inf
+        for i in idx:
+            w = omega[i] - mag[i] * (omega[i + 1] - omega[i]) / (mag[i + 1] - mag[i])
+            L = (k_p + k_i / (1j * w)) * b / (1j * w - a)
+            phi = np.mod(np.pi + np.angle(L), 2 * np.pi)  # phase left to lose to the delay
+            best = min(best, phi / w)
+        out.append(best)
+    return np.array(out)
+
+
+# ------------------------------------------------------------------------------------------
+# Figures
+# ------------------------------------------------------------------------------------------
+
+
+def _edges(v: np.ndarray, log: bool) -> np.ndarray:
+    v = np.asarray(v, float)
+    if v.size == 1:
+        return np.array([v[0] * 0.9, v[0] * 1.1]) if log else np.array([v[0] - 0.5, v[0] + 0.5])
+    w = np.log(v) if log else v
+    mid = (w[1:] + w[:-1]) / 2
+    e = np.concatenate([[w[0] - (mid[0] - w[0])], mid, [w[-1] + (w[-1] - mid[-1])]])
+    return np.exp(e) if log else e
+
+
+def _grid_values(job: Job, metric: str):
+    """Per grid cell: the median metric of the non-diverged draws and the failure fraction."""
+    ga = job.grid_axes
+    shape = tuple(job.manifest["grid_shape"])
+    g = job.table["grid"]
+    div = job.table["diverged"].astype(bool)
+    m = np.asarray(job.table[metric], float)
+    n_cells = int(np.prod(shape))
+    med = np.full(n_cells, np.nan)
+    fail = np.zeros(n_cells)
+    for c in range(n_cells):
+        sel = g == c
+        fail[c] = div[sel].mean()
+        ok = m[sel & ~div]
+        ok = ok[np.isfinite(ok)]
+        if ok.size:
+            med[c] = np.median(ok)
+    from fpjax.sweep import parse_axis
+
+    vals = [parse_axis(a["name"], {a["kind"]: a["args"]}).values for a in ga]
+    return vals, med.reshape(shape), fail.reshape(shape)
+
+
+def _axis_label(name: str) -> str:
+    nice = {"controller.h_ratio": "ĥ / h (model / true delay)", "plant.h": "true delay h [s]",
+            "controller.h": "model delay ĥ [s]", "plant.db_rel": "Δb / b",
+            "plant.da_rel": "Δa / a", "controller.p0": "observer pole p0",
+            "controller.kp": "proportional gain kp", "controller.ki": "integral gain ki",
+            "disturbance.d": "disturbance d", "plant.delay.amp": "delay oscillation amp [s]",
+            "plant.delay.jitter": "delay jitter half-width [s]"}
+    return nice.get(name, name)
+
+
+def heatmaps(jobs: Sequence[Job], metric: str, path: Path, *, overlay=None, marks=(),
+             log_color=True) -> list[str]:
+    """Side-by-side heat-maps of ``metric`` over the two grid axes, divergent cells hatched.
+    Returns notes for the report (what the overlay says)."""
+    notes = []
+    data = [_grid_values(j, metric) for j in jobs]
+    ga = jobs[0].grid_axes
+    xs_log = ga[0]["kind"] == "logspace"
+    ys_log = ga[1]["kind"] == "logspace"
+    finite = np.concatenate([d[1][np.isfinite(d[1])].ravel() for d in data] + [np.zeros(0)])
+    pos = finite[finite > 0]
+    if log_color and pos.size and pos.max() / max(pos.min(), 1e-300) > 20:
+        norm = LogNorm(vmin=max(pos.min(), pos.max() * 1e-6), vmax=pos.max())
+    else:
+        norm = Normalize(vmin=finite.min() if finite.size else 0,
+                         vmax=finite.max() if finite.size else 1)
+    extra = len(jobs) > 1
+    ncol = len(jobs) + (1 if extra else 0)
+    ncols = min(ncol, 3)
+    nrows = math.ceil(ncol / ncols)
+    fig, axs = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.9 * nrows), squeeze=False)
+    axs = axs.ravel()
+    mesh = None
+    for ax, job, (vals, med, fail) in zip(axs, jobs, data):
+        xe, ye = _edges(vals[0], xs_log), _edges(vals[1], ys_log)
+        # arrays are (n_x, n_y) with the first axis along x: transpose for pcolormesh
+        mesh = ax.pcolormesh(xe, ye, np.ma.masked_invalid(med.T), norm=norm, cmap="viridis",
+                             shading="flat")
+        bad = np.ma.masked_where(fail.T <= 0, fail.T)
+        ax.pcolormesh(xe, ye, bad, cmap="Greys", vmin=0, vmax=1.5, shading="flat", alpha=0.9)
+        X, Y = np.meshgrid(vals[0], vals[1], indexing="ij")
+        sel = fail > 0
+        if sel.any():
+            ax.scatter(X[sel], Y[sel], marker="x", s=14, color="crimson", lw=0.8,
+                       label="diverged")
+        _overlay(ax, job, ga, vals, overlay, notes)
+        for mk in marks or ():
+            ax.plot([mk["x"]], [mk["y"]], marker="*", ms=13, color="gold", mec="k",
+                    ls="none", label=mk.get("label", "mark"))
+        ax.set_xscale("log" if xs_log else "linear")
+        ax.set_yscale("log" if ys_log else "linear")
+        ax.set_xlim(xe[0], xe[-1])
+        ax.set_ylim(ye[0], ye[-1])
+        ax.set_xlabel(_axis_label(ga[0]["name"]))
+        ax.set_ylabel(_axis_label(ga[1]["name"]))
+        fr = job.summary["failure_rate"]
+        ax.set_title(f"{job.label}  (diverged {100 * fr:.0f} %)", fontsize=10)
+        h, lab = ax.get_legend_handles_labels()
+        if h:
+            uniq = dict(zip(lab, h))
+            ax.legend(uniq.values(), uniq.keys(), fontsize=7, loc="best", framealpha=0.8)
+    if extra:
+        ax = axs[len(jobs)]
+        for i, (job, (vals, _, fail)) in enumerate(zip(jobs, data)):
+            ok = (fail.T < 0.5).astype(float)
+            if 0 < ok.mean() < 1 and min(ok.shape) > 1:
+                cs = ax.contour(vals[0], vals[1], ok, levels=[0.5], colors=[COLORS[i % 10]],
+                                linewidths=1.8)
+                cs.collections[0].set_label(job.label) if hasattr(cs, "collections") else None
+            ax.plot([], [], color=COLORS[i % 10], lw=1.8,
+                    label=f"{job.label}: {100 * (1 - fail.mean()):.0f} % stable")
+        ax.set_xscale("log" if xs_log else "linear")
+        ax.set_yscale("log" if ys_log else "linear")
+        ax.set_xlabel(_axis_label(ga[0]["name"]))
+        ax.set_ylabel(_axis_label(ga[1]["name"]))
+        ax.set_title("stability boundaries (stable side: < 50 % diverged)", fontsize=10)
+        ax.legend(fontsize=7, loc="best")
+        ax.grid(alpha=0.3)
+    for ax in axs[ncol:]:
+        ax.axis("off")
+    if mesh is not None:
+        fig.colorbar(mesh, ax=list(axs[: len(jobs)]), shrink=0.85,
+                     label=f"{metric} (median over draws)" if jobs[0].manifest["samples"] > 1
+                     else metric)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return notes
+
+
+def _overlay(ax, job: Job, ga, vals, overlay, notes):
+    names = [a["name"] for a in ga]
+    if overlay == "small_gain" and {"controller.p0", "plant.db_rel"} <= set(names):
+        r = int(_get(job.cfg, "controller.r", 2))
+        h = float(_get(job.cfg, "controller.h", _get(job.cfg, "plant.h", 1.0)))
+        rule = str(_get(job.cfg, "controller.gain_rule", "binomial"))
+        ip = names.index("controller.p0")
+        pv = vals[ip]
+        p_fine = np.geomspace(pv.min(), pv.max(), 60) if pv.min() > 0 else np.linspace(
+            pv.min(), pv.max(), 60)
+        bnd = small_gain_bound(p_fine, r, h, rule)
+        for sgn in (1, -1):
+            xy = (p_fine, sgn * bnd) if ip == 0 else (sgn * bnd, p_fine)
+            ax.plot(*xy, color="w", lw=2.2)
+            ax.plot(*xy, color="k", lw=1.0, ls="--",
+                    label="small-gain bound |Δb/b|·max|G| = 1")
+        seed_bound = small_gain_bound([10.0], r, h, rule)[0]
+        notes.append(f"{job.label}: small-gain bound at p0 = 10 is |Δb/b| < {seed_bound:.3g} "
+                     f"(max|G| = {1 / seed_bound:.3g}, r = {r}, ĥ = {h:g} s); the seed's "
+                     f"Δb/b = 0.2 is {'inside' if 0.2 < seed_bound else 'outside'} it.")
+    if overlay == "delay_margin" and "plant.h" in names and (
+            "controller.kp" in names or "controller.lam" in names):
+        a = float(_get(job.cfg, "plant.a")) * (1 + float(_get(job.cfg, "plant.da_rel", 0)))
+        b = float(_get(job.cfg, "plant.b")) * (1 + float(_get(job.cfg, "plant.db_rel", 0)))
+        ig = 1 - names.index("plant.h")
+        gv = vals[ig]
+        g_fine = np.geomspace(gv.min(), gv.max(), 80) if gv.min() > 0 else np.linspace(
+            gv.min(), gv.max(), 80)
+        ki = _get(job.cfg, "controller.ki")
+        if names[ig] == "controller.kp":
+            lam = float(_get(job.cfg, "controller.lam", 1.0))
+            ki_v = float(ki) if ki is not None else lam ** 2 / float(_get(job.cfg, "plant.b"))
+            hm = pi_delay_margin(g_fine, ki_v, a, b)
+        else:
+            bn, an = float(_get(job.cfg, "plant.b")), float(_get(job.cfg, "plant.a"))
+            hm = pi_delay_margin((2 * g_fine + an) / bn, g_fine ** 2 / bn, a, b)
+        fin = np.isfinite(hm)
+        xy = (hm[fin], g_fine[fin]) if ig == 1 else (g_fine[fin], hm[fin])
+        ax.plot(*xy, color="w", lw=2.2)
+        ax.plot(*xy, color="k", lw=1.0, ls="--", label="analytic delay margin")
+        notes.append(f"{job.label}: dashed line = delay margin of the continuous PI loop on "
+                     f"the true plant (a = {a:.4g}, b = {b:.4g}); above/right of it the loop "
+                     "is unstable.")
+
+
+def line_plots(jobs: Sequence[Job], metric: str, path: Path) -> None:
+    """1-D grid: median metric (5-95 % band over draws) and failure rate against the axis."""
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True)
+    ax0 = jobs[0].grid_axes[0]
+    for i, job in enumerate(jobs):
+        vals, med, fail = _grid_values(job, metric)
+        x = vals[0]
+        c = COLORS[i % 10]
+        a1.plot(x, med, "o-", color=c, ms=3, label=job.label)
+        if job.manifest["samples"] > 1:
+            g = job.table["grid"]
+            m = np.where(job.table["diverged"], np.nan, job.table[metric].astype(float))
+            lo = [np.nanpercentile(m[g == k], 5) if np.any(np.isfinite(m[g == k])) else np.nan
+                  for k in range(x.size)]
+            hi = [np.nanpercentile(m[g == k], 95) if np.any(np.isfinite(m[g == k])) else np.nan
+                  for k in range(x.size)]
+            a1.fill_between(x, lo, hi, color=c, alpha=0.2)
+        a2.plot(x, 100 * fail, "o-", color=c, ms=3, label=job.label)
+    a1.set_ylabel(metric)
+    a1.set_yscale("log")
+    a1.legend(fontsize=8)
+    a1.grid(alpha=0.3)
+    a2.set_ylabel("diverged [%]")
+    a2.set_xlabel(_axis_label(ax0["name"]))
+    a2.grid(alpha=0.3)
+    if ax0["kind"] == "logspace":
+        a2.set_xscale("log")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def cdfs(jobs: Sequence[Job], path: Path) -> list[str]:
+    """Empirical CDF of each metric per job (over the scenarios that did not diverge)."""
+    names = [m for m in METRICS if m in jobs[0].table]
+    ncols = min(3, len(names))
+    nrows = math.ceil(len(names) / ncols)
+    fig, axs = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.4 * nrows), squeeze=False)
+    axs = axs.ravel()
+    for ax, m in zip(axs, names):
+        for i, job in enumerate(jobs):
+            v = np.asarray(job.table[m], float)[~job.table["diverged"].astype(bool)]
+            v = np.sort(v[np.isfinite(v)])
+            if v.size == 0:
+                continue
+            y = np.arange(1, v.size + 1) / job.table["diverged"].size  # failures never reach 1
+            ax.step(v, y, where="post", color=COLORS[i % 10],
+                    label=f"{job.label} ({100 * job.summary['failure_rate']:.1f} % div.)")
+        ax.set_xlabel(m)
+        ax.set_ylabel("fraction of scenarios ≤ x")
+        vals = np.concatenate([np.asarray(j.table[m], float) for j in jobs])
+        vals = vals[np.isfinite(vals) & (vals > 0)]
+        if vals.size and vals.max() / vals.min() > 50:
+            ax.set_xscale("log")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+    axs[0].legend(fontsize=7, loc="lower right")
+    for ax in axs[len(names):]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return names
+
+
+def _masked_error(job: Job):
+    """e(t) = x - x_r of the recorded trajectories (first component), NaN after divergence."""
+    tr = job.traj
+    t = np.asarray(tr["t"], float)
+    e = (np.asarray(tr["x"]) - np.asarray(tr["x_r"]))
+    e = e[..., 0] if e.ndim == 3 else e
+    td = np.asarray(job.table["t_diverge"], float)[tr["idx"]]
+    e = np.where(t[None, :] >= td[:, None] - 1e-12, np.nan, e)
+    return t, e
+
+
+def error_bands(jobs: Sequence[Job], path: Path) -> bool:
+    """5/50/95 % bands (and the max |e| envelope) of e(t) per job from the random subsample."""
+    jobs = [j for j in jobs if j.traj is not None and "x" in j.traj and "x_r" in j.traj]
+    if not jobs:
+        return False
+    fig, axs = plt.subplots(len(jobs), 1, figsize=(9, 2.6 * len(jobs)), sharex=True,
+                            squeeze=False)
+    for ax, job in zip(axs[:, 0], jobs):
+        t, e = _masked_error(job)
+        rand = ~job.traj["worst"].astype(bool) if "worst" in job.traj else np.ones(len(e), bool)
+        er = e[rand] if rand.sum() >= 3 else e
+        with np.errstate(all="ignore"):
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                p5, p50, p95 = np.nanpercentile(er, [5, 50, 95], axis=0)
+                emax = np.nanmax(np.abs(er), axis=0)
+        ax.fill_between(t, -emax, emax, color="0.85", label="max |e| (subsample)")
+        ax.fill_between(t, p5, p95, color="tab:blue", alpha=0.35, label="5-95 %")
+        ax.plot(t, p50, color="tab:blue", lw=1.0, label="median")
+        ax.axhline(0, color="k", lw=0.5)
+        lim = np.nanmax(np.abs(np.concatenate([p5, p95])))
+        if np.isfinite(lim) and lim > 0:
+            ax.set_ylim(-2.5 * lim, 2.5 * lim)
+        ax.set_ylabel("e = x - x_r")
+        ax.set_title(f"{job.label}: e(t) over {int(er.shape[0])} random scenarios "
+                     "(diverged ones cut at divergence)", fontsize=10)
+        ax.legend(fontsize=7, loc="upper right", ncol=3)
+        ax.grid(alpha=0.3)
+    axs[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def worst_rows(job: Job, metric: str, k: int) -> np.ndarray:
+    from fpjax.sweep import worst_indices
+
+    return worst_indices(job.table, metric, k)
+
+
+def worst_figure(jobs: Sequence[Job], metric: str, k: int, path: Path) -> bool:
+    """x(t) against x_r(t) for the worst recorded scenarios of each job."""
+    jobs = [j for j in jobs if j.traj is not None and "x" in j.traj and "x_r" in j.traj]
+    if not jobs:
+        return False
+    fig, axs = plt.subplots(len(jobs), 1, figsize=(9, 2.8 * len(jobs)), sharex=True,
+                            squeeze=False)
+    for ax, job in zip(axs[:, 0], jobs):
+        tr = job.traj
+        t = np.asarray(tr["t"], float)
+        idx = list(tr["idx"])
+        worst = [i for i in worst_rows(job, metric, k) if i in idx]
+        for n, sc in enumerate(worst):
+            row = idx.index(sc)
+            x = np.asarray(tr["x"][row])
+            x = x[:, 0] if x.ndim == 2 else x
+            td = float(job.table["t_diverge"][sc])
+            s = t < td
+            ax.plot(t[s], x[s], color=COLORS[n % 10], lw=1.0,
+                    label=f"#{sc}" + (f" (div. {td:.1f} s)" if np.isfinite(td) else ""))
+        xr = np.asarray(tr["x_r"][0])
+        xr = xr[:, 0] if xr.ndim == 2 else xr
+        ax.plot(t, xr, "k--", lw=0.8, label="x_r (first)")
+        ax.set_title(f"{job.label}: worst scenarios by {metric}", fontsize=10)
+        ax.legend(fontsize=7, ncol=4, loc="best")
+        ax.grid(alpha=0.3)
+        fin = np.concatenate([np.asarray(tr["x"][idx.index(s)]).ravel() for s in worst] + [xr])
+        fin = fin[np.isfinite(fin)]
+        if fin.size:
+            lo, hi = np.percentile(fin, [1, 99])
+            pad = 0.3 * (hi - lo + 1e-9)
+            ax.set_ylim(lo - pad, hi + pad)
+    axs[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+# ------------------------------------------------------------------------------------------
+# The report
+# ------------------------------------------------------------------------------------------
+
+
+def _f(v) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, (bool, np.bool_)):
+        return "yes" if v else "no"
+    v = float(v)
+    if not math.isfinite(v):
+        return "inf" if v > 0 else "nan"
+    return f"{v:.4g}"
+
+
+def _summary_table(jobs: Sequence[Job], metrics: Sequence[str]) -> list[str]:
+    lines = ["| job | scenarios | diverged | " + " | ".join(
+        f"{m} p5 / p50 / p95 / max" for m in metrics) + " |",
+             "|---|---|---|" + "---|" * len(metrics)]
+    for j in jobs:
+        s = j.summary
+        cells = []
+        for m in metrics:
+            st = s["metrics"].get(m)
+            cells.append("–" if st is None else " / ".join(
+                _f(st[q]) for q in ("p5", "p50", "p95", "max")))
+        lines.append(f"| {j.label} | {s['n']} | {100 * s['failure_rate']:.2f} % | "
+                     + " | ".join(cells) + " |")
+    return lines
+
+
+def _worst_table(job: Job, metric: str, k: int) -> list[str]:
+    axes = [a["name"] for a in job.manifest["axes"]]
+    extra = [c for c in ("controller.h", "plant.delay.seed") if c in job.table and c not in axes]
+    cols = axes + extra
+    rows = worst_rows(job, metric, k)
+    lines = [f"Worst {len(rows)} scenarios of **{job.label}** (diverged first, then largest "
+             f"`{metric}`):", "",
+             "| scenario | " + " | ".join(cols) + f" | {metric} | diverged | t_diverge |",
+             "|---|" + "---|" * (len(cols) + 3)]
+    for i in rows:
+        lines.append(f"| {int(job.table['scenario'][i])} | " + " | ".join(
+            _f(job.table[c][i]) for c in cols) + f" | {_f(job.table[metric][i])} | "
+            f"{_f(bool(job.table['diverged'][i]))} | {_f(job.table['t_diverge'][i])} |")
+    return lines
+
+
+def _axes_text(job: Job) -> str:
+    parts = []
+    for a in job.manifest["axes"]:
+        parts.append(f"`{a['name']}` {a['kind']} {a['args']}")
+    return "; ".join(parts) or "none"
+
+
+def build_report(dirs: Sequence[Path], out: Path, *, fmt: str = "md", metric: str | None = None,
+                 overlay: str | None = None, marks=None, title: str | None = None) -> Path:
+    """Write ``report.md`` (or ``report.html``) and figures into ``out`` for the sweep
+    directories ``dirs`` (several: side by side). Report options default to the first job's
+    ``report`` config section."""
+    jobs = [Job(d) for d in dirs]
+    if not jobs:
+        raise FileNotFoundError("no finished sweep (manifest.json + results.npz) found")
+    _labels(jobs)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rep = jobs[0].cfg.get("report", {}) or {}
+    metric = metric or str(rep.get("metric", "rms_e_tail"))
+    if metric not in jobs[0].table:
+        raise KeyError(f"metric {metric!r} not in the results; available: "
+                       f"{[k for k in jobs[0].table if k not in ('scenario', 'grid', 'draw')]}")
+    overlay = overlay if overlay is not None else rep.get("overlay")
+    marks = marks if marks is not None else (rep.get("marks") or [])
+    k_worst = int(rep.get("worst", 6))
+    j0 = jobs[0]
+    name = title or str(_get(j0.cfg, "sweep.name", "sweep"))
+    md = [f"# fpjax sweep report: {name}", ""]
+    md += [f"{len(jobs)} job(s); axes: {_axes_text(j0)}; "
+           f"{j0.manifest['n_scenarios']} scenarios per job"
+           + (f" ({j0.manifest['samples']} Monte-Carlo draws per grid point, seed "
+              f"{j0.manifest['seed']})" if j0.manifest["samples"] else "")
+           + f"; T = {j0.manifest['T']:g} s, dt = {j0.manifest['dt']:g} s; plant "
+           f"`{_get(j0.cfg, 'plant.name')}`, reference `{_get(j0.cfg, 'reference.name')}`.", ""]
+    notes_cfg = _get(j0.cfg, "sweep.notes")
+    if notes_cfg:
+        md += [str(notes_cfg).strip(), ""]
+    metrics = [m for m in ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae")
+               if m in j0.table]
+    md += ["## Summary", "", "Percentiles over the scenarios that did not diverge.", ""]
+    md += _summary_table(jobs, metrics) + [""]
+    figs = []
+    n_grid = len(j0.grid_axes)
+    if n_grid == 2:
+        p = out / "heatmap.png"
+        notes = heatmaps(jobs, metric, p, overlay=overlay, marks=marks,
+                         log_color=bool(rep.get("log_color", True)))
+        figs.append(("Heat-map", p, f"`{metric}` per cell (grey with red × : diverged)"))
+        md += ["## Heat-map", "", f"![heat-map]({p.name})", ""]
+        md += [f"`{metric}` per grid cell; grey cells with a red × diverged (any draw). "
+               + ("The last panel overlays every job's stability boundary." if len(jobs) > 1
+                  else ""), ""]
+        md += [f"- {n}" for n in notes] + ([""] if notes else [])
+        md += _tolerance_table(jobs) + [""]
+    elif n_grid == 1:
+        p = out / "lines.png"
+        line_plots(jobs, metric, p)
+        md += ["## Along the axis", "", f"![lines]({p.name})", ""]
+    if j0.manifest["samples"] > 1 or n_grid == 0:
+        p = out / "cdf.png"
+        cdfs(jobs, p)
+        md += ["## Distributions", "", f"![cdf]({p.name})", "",
+               "Empirical CDF per metric; the curves stop short of 1 by the failure rate.", ""]
+    if error_bands(jobs, out / "error_bands.png"):
+        md += ["## Tracking error over time", "", "![bands](error_bands.png)", ""]
+    md += ["## Worst cases", ""]
+    for j in jobs:
+        md += _worst_table(j, metric, k_worst) + [""]
+    if worst_figure(jobs, metric, k_worst, out / "worst.png"):
+        md += ["![worst](worst.png)", ""]
+    md += ["## Jobs", ""] + [f"- {j.label}: `{j.path}` (fingerprint "
+                             f"{j.manifest['fingerprint']})" for j in jobs] + [""]
+    text = "\n".join(md)
+    if fmt == "html":
+        path = out / "report.html"
+        path.write_text(_to_html(text, name))
+    else:
+        path = out / "report.md"
+        path.write_text(text)
+    return path
+
+
+def _tolerance_table(jobs: Sequence[Job]) -> list[str]:
+    """Per job and value of the second axis: the range of the first axis without divergence."""
+    ga = jobs[0].grid_axes
+    lines = [f"Range of {_axis_label(ga[0]['name'])} without divergence, per "
+             f"{_axis_label(ga[1]['name'])}:", "",
+             "| " + ga[1]["name"] + " | " + " | ".join(j.label for j in jobs) + " |",
+             "|---|" + "---|" * len(jobs)]
+    data = [_grid_values(j, "diverged" if "diverged" in j.table else "rms_e_tail")
+            for j in jobs]
+    yv = data[0][0][1]
+    for iy, y in enumerate(yv):
+        cells = []
+        for vals, _, fail in data:
+            ok = vals[0][fail[:, iy] == 0]
+            cells.append("none" if ok.size == 0 else f"{ok.min():.3g} – {ok.max():.3g}"
+                         + ("" if ok.size == fail.shape[0] or _contiguous(fail[:, iy] == 0)
+                            else " (gaps)"))
+        lines.append(f"| {y:.3g} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _contiguous(mask: np.ndarray) -> bool:
+    idx = np.nonzero(mask)[0]
+    return idx.size == 0 or idx[-1] - idx[0] + 1 == idx.size
+
+
+def _to_html(md: str, title: str) -> str:
+    """A plain HTML rendering of the report's markdown subset (headings, images, tables)."""
+    out = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
+           "</title><style>body{font-family:sans-serif;max-width:1100px;margin:auto}"
+           "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 6px}"
+           "</style></head><body>"]
+    in_table = False
+    for line in md.splitlines():
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if all(set(c) <= {"-"} for c in cells):
+                continue
+            if not in_table:
+                out.append("<table>")
+                in_table = True
+            out.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
+            continue
+        if in_table:
+            out.append("</table>")
+            in_table = False
+        if line.startswith("#"):
+            lvl = len(line) - len(line.lstrip("#"))
+            out.append(f"<h{lvl}>{html.escape(line.lstrip('#').strip())}</h{lvl}>")
+        elif line.startswith("!["):
+            src = line[line.index("(") + 1: line.rindex(")")]
+            out.append(f"<p><img src='{html.escape(src)}' style='max-width:100%'></p>")
+        elif line.strip():
+            out.append(f"<p>{html.escape(line)}</p>")
+    if in_table:
+        out.append("</table>")
+    out.append("</body></html>")
+    return "\n".join(out)
