@@ -108,3 +108,37 @@ def check_values(values: dict, where: str = "") -> None:
         if arr is not None and not np.all(np.isfinite(arr)):
             raise FpjaxInputError(f"{key} = {val!r}{where} is not a finite number: set {key} to a "
                                   "finite value in the config or on the command line")
+
+
+def check_scalar_values(values: dict, *, dt: float, capacity: int, where: str = "") -> None:
+    """NumPy-only checks of a scalar-plant scenario's knob values (nothing is compiled):
+    finite numbers, delays inside the buffer, sensible observer pole, bound and tail."""
+    check_values(values, where)
+    h_cap = (capacity - 2) * dt
+    for key in ("plant.h", "controller.h"):
+        if key not in values:
+            continue
+        h = np.asarray(values[key], float)
+        if np.any(h < 0):
+            raise FpjaxInputError(f"{key} = {h.min():g}{where} must be >= 0 (a delay in seconds)")
+        if np.any(h > h_cap + 1e-12):
+            raise FpjaxInputError(
+                f"{key} = {h.max():g} s{where} is beyond the delay buffer, which holds delays up "
+                f"to {h_cap:g} s at dt = {dt:g}: raise h_max to at least {h.max():g} (e.g. "
+                f"h_max={math.ceil(h.max() * 1.25 * 10) / 10:g}), or lower {key}")
+    if "plant.delay.amp" in values:
+        top = (np.asarray(values["plant.h"], float) + np.abs(values["plant.delay.amp"])
+               + np.abs(values["plant.delay.jitter"]))
+        if np.any(top > h_cap + 1e-12):
+            raise FpjaxInputError(
+                f"the time-varying delay reaches {np.max(top):g} s (plant.h + |plant.delay.amp| + "
+                f"|plant.delay.jitter|){where}, beyond the buffer's {h_cap:g} s: raise h_max")
+        if np.any(np.asarray(values["plant.delay.period"], float) <= 0):
+            raise FpjaxInputError("plant.delay.period must be > 0 (seconds)")
+    rules = (("plant.b", lambda v: v != 0, "must be non-zero (the input gain)"),
+             ("controller.p0", lambda v: v > 0, "must be > 0 (observer poles sit at -p0)"),
+             ("sim.bound", lambda v: v > 0, "must be > 0"),
+             ("sim.tail_fraction", lambda v: (v > 0) & (v <= 1), "must lie in (0, 1]"))
+    for key, ok, msg in rules:
+        if key in values and not np.all(ok(np.asarray(values[key], float))):
+            raise FpjaxInputError(f"{key} = {values[key]}{where} {msg}")

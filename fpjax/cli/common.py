@@ -20,36 +20,39 @@ from fpjax.validate import FpjaxInputError, capacity_for
 DTYPES = {"float64": jnp.float64, "float32": jnp.float32}
 
 
-def _num(cfg_value):
-    if isinstance(cfg_value, (ListConfig, list, tuple)):
-        return [float(v) for v in cfg_value]
-    return float(cfg_value)
+def _num(cfg_value, key="value"):
+    try:
+        if isinstance(cfg_value, (ListConfig, list, tuple)):
+            return [float(v) for v in cfg_value]
+        return float(cfg_value)
+    except (TypeError, ValueError):
+        raise FpjaxInputError(f"{key} must be a number (or a list of numbers), got "
+                              f"{cfg_value!r}") from None
 
 
 def scenario_values(cfg: DictConfig, controller: DictConfig | None = None) -> dict:
     """Knob values (see :data:`fpjax.scenarios.KNOBS`) of the scalar-plant scenario in ``cfg``."""
-    pl = cfg.plant
     ct = cfg.controller if controller is None else controller
-    ref = cfg.reference
-    v = {
-        "plant.a": _num(pl.a), "plant.b": _num(pl.b), "plant.da_rel": _num(pl.da_rel),
-        "plant.db_rel": _num(pl.db_rel), "plant.h": _num(pl.h), "plant.x0": _num(pl.x0),
-        "plant.u_hist": _num(pl.get("u_hist", 0.0)), "disturbance.d": _num(cfg.disturbance.d),
-        "controller.h": _num(ct.h), "controller.lam": _num(ct.lam), "controller.p0": _num(ct.p0),
-        "reference.levels": _num(ref.levels), "reference.times": _num(ref.times),
-        "reference.amp": _num(ref.amp), "reference.omega": _num(ref.omega),
-        "reference.phase": _num(ref.phase), "sim.bound": _num(cfg.sim.bound),
-        "sim.tail_fraction": _num(cfg.sim.tail_fraction),
+    src = {
+        "plant.a": cfg.plant.a, "plant.b": cfg.plant.b, "plant.da_rel": cfg.plant.da_rel,
+        "plant.db_rel": cfg.plant.db_rel, "plant.h": cfg.plant.h, "plant.x0": cfg.plant.x0,
+        "plant.u_hist": cfg.plant.get("u_hist", 0.0), "disturbance.d": cfg.disturbance.d,
+        "controller.h": ct.h, "controller.lam": ct.lam, "controller.p0": ct.p0,
+        "reference.levels": cfg.reference.levels, "reference.times": cfg.reference.times,
+        "reference.amp": cfg.reference.amp, "reference.omega": cfg.reference.omega,
+        "reference.phase": cfg.reference.phase, "sim.bound": cfg.sim.bound,
+        "sim.tail_fraction": cfg.sim.tail_fraction,
     }
     if ct.kp is not None:
-        v["controller.kp"] = _num(ct.kp)
+        src["controller.kp"] = ct.kp
     if ct.ki is not None:
-        v["controller.ki"] = _num(ct.ki)
+        src["controller.ki"] = ct.ki
+    v = {k: _num(val, k) for k, val in src.items()}
     if varying_delay(cfg):
-        dl = pl.delay
-        v.update({"plant.delay.amp": _num(dl.amp), "plant.delay.period": _num(dl.period),
-                  "plant.delay.phase": _num(dl.phase), "plant.delay.jitter": _num(dl.jitter),
-                  "plant.delay.seed": int(dl.seed)})
+        dl = cfg.plant.delay
+        for name in ("amp", "period", "phase", "jitter"):
+            v[f"plant.delay.{name}"] = _num(dl[name], f"plant.delay.{name}")
+        v["plant.delay.seed"] = int(dl.seed)
     return v
 
 

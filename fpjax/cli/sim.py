@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from fpjax.cli.common import fail, plant_kind, quiet_logs, to_plain
 from fpjax.cli.paths import config_dir
 from fpjax.closed_loop import SCHEMES
-from fpjax.validate import FpjaxInputError, check_params, check_values
+from fpjax.validate import FpjaxInputError, check_params, check_scalar_values, check_values
 
 OBSERVER_SCHEMES = tuple(k for k, s in SCHEMES.items() if s.predictor in ("sanz", "du"))
 PRED_NAMES = {"none": "x", "standard": "x_p", "lechappe": "X_p", "sanz": "X_p2", "du": "X_p3"}
@@ -75,7 +75,15 @@ def prepare(cfg: DictConfig):
             values = kind.complete(kind.values(rc), rc)
         except KeyError as err:
             raise FpjaxInputError(str(err)) from None
-        check_values(values, f" (run {run['label']})")
+        try:
+            if kind.name == "scalar":
+                check_scalar_values(values, dt=float(rc.dt), capacity=capacity(rc))
+            else:
+                check_values(values)
+        except FpjaxInputError as err:
+            if len(runs) > 1:
+                raise FpjaxInputError(f"{err} [in run {run['label']}]") from None
+            raise
         params = kind.make_params(values, dtype)
         check_params(params, dt=float(rc.dt), capacity=capacity(rc),
                      names={"plant.h": "plant.h", "controller.h": "controller.h",
