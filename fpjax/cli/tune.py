@@ -364,6 +364,10 @@ def plots(out, hist, before, after, summ, cfg, scheme):
     va = [summ[1][k] for k in keys]
     a1.bar(xs - 0.2, vb, 0.4, label="default")
     a1.bar(xs + 0.2, va, 0.4, label="tuned")
+    for x, b, a in zip(xs, vb, va):
+        a1.text(x - 0.2, b, f"{b:.3g}", ha="center", va="bottom", fontsize=8)
+        a1.text(x + 0.2, a, f"{a:.3g}", ha="center", va="bottom", fontsize=8)
+    a1.set_yscale("log")
     a1.set_xticks(xs, ["mean", f"CVaR {alpha:g}", "max"])
     a1.set_ylabel(f"held-out {cfg.tune.cost}")
     a1.set_title(f"{summ[0]['n']} held-out scenarios (diverged: {summ[0]['n_diverged']} -> "

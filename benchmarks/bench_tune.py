@@ -1,0 +1,219 @@
+"""Benchmarks of fpjax-tune (issue 4). Results go to benchmarks/out/tune_*.json (+ PNG).
+
+    python benchmarks/bench_tune.py cost      # gradient step cost as a multiple of a forward pass
+    python benchmarks/bench_tune.py memory    # remat: compiled temp memory, and a 10^3 x 10^5 step
+    python benchmarks/bench_tune.py optuna    # gradient tuning vs Hydra's Optuna sweeper
+    python benchmarks/bench_tune.py all
+
+Every number is measured on the machine it runs on (wall clock after compilation unless said).
+The problem is the proposed controller (r = 1) on the Monte-Carlo uncertainty of Table II
+(configs/tune/uncertainty/table2.yaml), tuning kp, ki and p0.
+"""
+from __future__ import annotations
+
+import glob
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import fpjax  # noqa: E402
+from fpjax import tune as tu  # noqa: E402
+from fpjax.simulate import simulate  # noqa: E402
+from fpjax.validate import capacity_for  # noqa: E402
+
+OUT = ROOT / "benchmarks" / "out"
+A, B = -1.0 / 1.1, 894.0 / 1.1
+RANGES = {"plant.da_rel": (-0.3, 0.3), "plant.db_rel": (-0.3, 0.3), "disturbance.d": (0.0, 10.0),
+          "plant.h": (0.5, 1.5)}
+
+
+def base_values(bound=1e100):
+    v = {"plant.a": A, "plant.b": B, "plant.da_rel": -0.2, "plant.db_rel": 0.2,
+         "disturbance.d": 5.0, "plant.h": 1.0, "controller.h": 1.0, "reference.levels": [700.0],
+         "reference.times": [], "reference.amp": 100.0, "reference.omega": 0.3,
+         "controller.p0": 2.0, "sim.bound": bound}
+    return tu.base_arrays(tu.complete_values(v))
+
+
+def problem(S, T, dt, checkpoint_every=0, chunk=0, h_max=1.6, risk="cvar", cost="tail_rms"):
+    system = fpjax.closed_loop("proposed", n=1, m=1, dt=dt, capacity=capacity_for(h_max, dt), r=1)
+    specs = (tu.ParamSpec("controller.kp", (2 + A) / B), tu.ParamSpec("controller.ki", 1 / B),
+             tu.ParamSpec("controller.p0", 2.0))
+    sampler, lo, hi = tu.sampler_of(RANGES)
+    prob = tu.Problem(system, specs, sampler, T, S, cost, risk, checkpoint_every, chunk)
+    data = tu.Data(base_values(), tu.objective_nums(alpha=0.9, tau=3.0, cap=3000.0), lo, hi)
+    return prob, data
+
+
+def timeit(fn, *args, reps=3):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return first, float(np.median(ts))
+
+
+def bench_cost(S=128, T=60.0, dt=1e-2):
+    """Wall time of one tuning step (value + grad + adam) vs one forward simulation of the same
+    batch: (a) the plain batched simulator (metrics only, no remat), (b) the objective alone."""
+    prob, data = problem(S, T, dt)
+    key = jax.random.PRNGKey(0)
+    tn = tu.tuner(prob, tu.make_optimizer("adam", 0.05))
+    st = tn.init()
+    vals = tu.values_of(prob.specs, st.z)
+    cols = tu.sample_columns(prob.sampler, key, S, data.lo, data.hi)
+    params = tu.build_batch(data.base, cols, vals)
+    fwd = jax.jit(jax.vmap(lambda p: simulate(prob.system, p, T).acc))
+    c_fwd, t_fwd = timeit(fwd, params)
+    c_obj, t_obj = timeit(tn.loss, st.z, key, data)
+    c_step, t_step = timeit(lambda: tn.step(st, key, data))
+    steps = int(round(T / dt))
+    rec = {"what": "gradient step cost vs forward", "scheme": "proposed r=1",
+           "knobs": ["kp", "ki", "p0"], "S": S, "T": T, "dt": dt, "steps": steps,
+           "checkpoint_every": tu._checkpoint_every(prob),
+           "forward_s": t_fwd, "objective_s": t_obj, "grad_step_s": t_step,
+           "ratio_step_over_forward": t_step / t_fwd, "ratio_step_over_objective": t_step / t_obj,
+           "compile_s": {"forward": c_fwd - t_fwd, "objective": c_obj - t_obj,
+                         "grad_step": c_step - t_step},
+           "forward_scenario_steps_per_s": S * steps / t_fwd,
+           "device": str(jax.devices()[0])}
+    print(json.dumps(rec, indent=1))
+    return rec
+
+
+def _temp_bytes(prob, data):
+    tn = tu.tuner(prob, tu.make_optimizer("adam", 0.05))
+    st = tn.init()
+    comp = tn.step.lower(st, jax.random.PRNGKey(0), data).compile()
+    ma = comp.memory_analysis()
+    return None if ma is None else int(ma.temp_size_in_bytes)
+
+
+def bench_memory(run_big=True):
+    """XLA's planned temp memory of the tuning step with and without remat, and one real step
+    of 10^3 scenarios x 10^5 steps (dt = 1e-3, T = 100 s) with chunked remat."""
+    rec = {"what": "memory of the tuning step", "compiled_temp_bytes": []}
+    for S, T, dt, ce, ch in ((64, 20.0, 1e-3, 0, 0), (64, 20.0, 1e-3, 20000, 0),
+                             (64, 20.0, 1e-3, 141, 0), (64, 20.0, 1e-3, 141, 16)):
+        prob, data = problem(S, T, dt, ce, ch, h_max=1.6)
+        t0 = time.perf_counter()
+        b = _temp_bytes(prob, data)
+        label = ("no remat (one block)" if ce == 20000 else f"checkpoint_every={tu._checkpoint_every(prob)}") + \
+            (f", scenario_chunk={ch}" if ch else "")
+        rec["compiled_temp_bytes"].append({"S": S, "steps": int(round(T / dt)), "config": label,
+                                           "temp_GiB": None if b is None else b / 2 ** 30,
+                                           "compile_s": time.perf_counter() - t0})
+        print(rec["compiled_temp_bytes"][-1], flush=True)
+    if run_big:
+        S, T, dt = 1000, 100.0, 1e-3
+        prob, data = problem(S, T, dt, checkpoint_every=1000, chunk=50, h_max=1.6)
+        tn = tu.tuner(prob, tu.make_optimizer("adam", 0.05))
+        st = tn.init()
+        b = _temp_bytes(prob, data)
+        t0 = time.perf_counter()
+        st2, info = tn.step(st, jax.random.PRNGKey(0), data)
+        jax.block_until_ready(info.loss)
+        wall = time.perf_counter() - t0
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20  # KiB -> GiB
+        rec["big"] = {"S": S, "steps": int(round(T / dt)), "checkpoint_every": 1000,
+                      "scenario_chunk": 50, "temp_GiB": None if b is None else b / 2 ** 30,
+                      "first_step_wall_s_incl_compile": wall, "peak_rss_GiB": rss,
+                      "loss": float(info.loss),
+                      "grad_finite": bool(all(np.isfinite(float(v)) for v in info.grad.values()))}
+        print(rec["big"], flush=True)
+    return rec
+
+
+def bench_optuna(n_trials=60, grad_steps=60, S=64, T=60.0, dt=1e-2):
+    """Best training objective reached vs wall time: fpjax-tune (adam, fixed batch) against
+    Hydra's Optuna sweeper (TPE, mode=evaluate) on the same objective and scenarios."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    common = [f"tune.batch={S}", f"T={T}", f"dt={dt}", "tune.cap=3000", "tune.tau=3.0",
+              "tune.seed=0"]
+    res = {"what": "gradient tuning vs Optuna sweeper", "S": S, "T": T, "dt": dt}
+    gdir = OUT / "tune_grad_run"
+    t0 = time.time()
+    cmd = [sys.executable, "-m", "fpjax.cli.tune", "controller.r=1", "controller.p0=2",
+           "tune/params=gains_observer", f"tune.steps={grad_steps}", "tune.fresh=false",
+           "tune.log_every=10", "eval.n=64", "plots=false", f"hydra.run.dir={gdir}"] + common
+    subprocess.run(cmd, check=True, env=env, cwd=ROOT)
+    grad_total = time.time() - t0
+    h = json.loads((gdir / "history.json").read_text())
+    # history wall is from the first (compiling) loss evaluation on; startup ~ total - tuning
+    startup = grad_total - h["wall_total"]
+    best = np.minimum.accumulate(np.asarray(h["loss"]))
+    res["grad"] = {"wall_s": [startup + w for w in h["wall"]], "best": best.tolist(),
+                   "total_s": grad_total, "final": h["final"],
+                   "objective_end": h["objective_first_batch_end"]}
+    odir = OUT / "tune_optuna_run"
+    t0 = time.time()
+    cmd = [sys.executable, "-m", "fpjax.cli.tune", "--config-name", "tune_optuna", "-m",
+           f"hydra.sweeper.n_trials={n_trials}", f"hydra.sweep.dir={odir}"] + common
+    subprocess.run(cmd, check=True, env=env, cwd=ROOT, stdout=subprocess.DEVNULL)
+    opt_total = time.time() - t0
+    recs = sorted((json.loads(Path(f).read_text()) for f in
+                   glob.glob(str(odir / "*" / "objective.json"))), key=lambda r: r["time"])
+    obj = np.asarray([r["objective"] for r in recs])
+    res["optuna"] = {"wall_s": [r["time"] - t0 for r in recs],
+                     "best": np.minimum.accumulate(obj).tolist(), "total_s": opt_total,
+                     "best_values": recs[int(np.argmin(obj))]["values"], "n_trials": len(recs)}
+    g, o = res["grad"], res["optuna"]
+    # When does each first reach the other's final best?
+    def reach(d, level):
+        for w, b in zip(d["wall_s"], d["best"]):
+            if b <= level:
+                return w
+        return None
+    res["summary"] = {"grad_best": g["best"][-1], "optuna_best": o["best"][-1],
+                      "grad_wall_to_optuna_best_s": reach(g, o["best"][-1]),
+                      "optuna_wall_to_grad_best_s": reach(o, g["best"][-1]),
+                      "grad_total_s": g["total_s"], "optuna_total_s": o["total_s"]}
+    print(json.dumps(res["summary"], indent=1))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    ax.step(g["wall_s"], g["best"], where="post", label=f"fpjax-tune (adam, {grad_steps} steps)")
+    ax.step(o["wall_s"], o["best"], where="post", label=f"Optuna TPE ({n_trials} trials)")
+    ax.set_xlabel("wall time since launch [s] (incl. start-up and compilation)")
+    ax.set_ylabel("best CVaR0.9 tail RMS so far [r/min]")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(OUT / "tune_vs_optuna.png", dpi=120)
+    return res
+
+
+def main(argv):
+    what = argv[1] if len(argv) > 1 else "all"
+    OUT.mkdir(parents=True, exist_ok=True)
+    if what in ("cost", "all"):
+        (OUT / "tune_cost.json").write_text(json.dumps(bench_cost(), indent=1))
+    if what in ("memory", "all"):
+        (OUT / "tune_memory.json").write_text(json.dumps(bench_memory(), indent=1))
+    if what in ("memory_small",):
+        (OUT / "tune_memory.json").write_text(json.dumps(bench_memory(False), indent=1))
+    if what in ("optuna", "all"):
+        (OUT / "tune_optuna.json").write_text(json.dumps(bench_optuna(), indent=1))
+
+
+if __name__ == "__main__":
+    main(sys.argv)
