@@ -302,3 +302,23 @@ def test_ring_buffer_is_not_copied_each_step():
         copies = [ln for ln in hlo.splitlines()
                   if re.search(rf"\[{S},{K}(,\d+)?\]\{{[^}}]*\}} copy\(", ln)]
         assert not copies, "\n".join(copies[:5])
+
+
+def test_varying_delay_path_reduces_to_constant_and_is_reproducible():
+    """With zero variation the per-step (Taylor φ-function) split equals the expm split; with
+    jitter the realised delay sequence depends only on the scenario's seed."""
+    dt, T = 1e-2, 4.0
+    const = fpjax.closed_loop("lechappe", n=1, m=1, dt=dt, capacity=120)
+    vary = fpjax.closed_loop("lechappe", n=1, m=1, dt=dt, capacity=120, varying_delay=True)
+    p0 = _motor(h=0.437)
+    pv = _motor(h=0.437, delay_profile=(0.0, 5.0, 0.0, 0.0, (0, 7)))
+    run_c = jax.jit(lambda p: simulate(const, p, T, record_every=1).trace)
+    run_v = jax.jit(lambda p: simulate(vary, p, T, record_every=1).trace)
+    np.testing.assert_allclose(np.asarray(run_v(pv).x), np.asarray(run_c(p0).x), rtol=1e-12)
+    pj = _motor(h=0.6, delay_profile=(0.1, 2.0, 0.0, 0.05, (0, 3)))
+    a, b = run_v(pj), run_v(pj)
+    h = np.asarray(a.h)
+    np.testing.assert_array_equal(h, np.asarray(b.h))
+    assert 0.45 <= h.min() < h.max() <= 0.75 and np.std(np.diff(h)) > 1e-3
+    pk = _motor(h=0.6, delay_profile=(0.1, 2.0, 0.0, 0.05, (0, 4)))
+    assert not np.array_equal(np.asarray(run_v(pk).h), h)
