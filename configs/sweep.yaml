@@ -33,6 +33,7 @@ sweep:
   seed: 0
   chunk: 256         # scenarios per vmapped call (memory / cache size; does not change results)
   progress: true
+  notes: null        # text put at the top of the report
 
 report:
   enabled: true      # write report.md + PNG figures when the sweep finishes

@@ -152,6 +152,14 @@ def pi_delay_margin(kp, ki, a: float, b: float, omega=None):
 # ------------------------------------------------------------------------------------------
 
 
+def _is_log(axis: dict) -> bool:
+    """Log-scaled plot axis: logspace grids, and value lists spanning a decade or more."""
+    if axis["kind"] == "logspace":
+        return True
+    v = np.asarray(axis["args"], float)
+    return axis["kind"] == "values" and v.size > 2 and v.min() > 0 and v.max() / v.min() >= 10
+
+
 def _edges(v: np.ndarray, log: bool) -> np.ndarray:
     v = np.asarray(v, float)
     if v.size == 1:
@@ -202,8 +210,7 @@ def heatmaps(jobs: Sequence[Job], metric: str, path: Path, *, overlay=None, mark
     notes = []
     data = [_grid_values(j, metric) for j in jobs]
     ga = jobs[0].grid_axes
-    xs_log = ga[0]["kind"] == "logspace"
-    ys_log = ga[1]["kind"] == "logspace"
+    xs_log, ys_log = _is_log(ga[0]), _is_log(ga[1])
     finite = np.concatenate([d[1][np.isfinite(d[1])].ravel() for d in data] + [np.zeros(0)])
     pos = finite[finite > 0]
     if log_color and pos.size and pos.max() / max(pos.min(), 1e-300) > 20:
@@ -344,7 +351,7 @@ def line_plots(jobs: Sequence[Job], metric: str, path: Path) -> None:
     a2.set_ylabel("diverged [%]")
     a2.set_xlabel(_axis_label(ax0["name"]))
     a2.grid(alpha=0.3)
-    if ax0["kind"] == "logspace":
+    if _is_log(ax0):
         a2.set_xscale("log")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

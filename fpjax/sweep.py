@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import csv
 import difflib
+import functools
 import hashlib
 import io
 import json
@@ -218,31 +219,46 @@ class Design(NamedTuple):
     seed: int
 
 
+def _tag(name: str) -> int:
+    return zlib.crc32(name.encode()) & 0x7FFFFFFF
+
+
 def axis_key(seed: int, draw, name: str):
     """The PRNG key of draw ``draw`` of axis ``name``."""
     k = jax.random.fold_in(jax.random.PRNGKey(int(seed)), draw)
-    return jax.random.fold_in(k, zlib.crc32(name.encode()) & 0x7FFFFFFF)
+    return jax.random.fold_in(k, _tag(name))
 
 
-def _sample(ax: Axis, key):
-    d = jnp.float64
-    if ax.kind == "uniform":
-        lo, hi = ax.args
-        return jax.random.uniform(key, (), d, lo, hi)
-    if ax.kind == "loguniform":
-        lo, hi = ax.args
-        return jnp.exp(jax.random.uniform(key, (), d, math.log(lo), math.log(hi)))
-    if ax.kind == "normal":
-        mu, sd = ax.args
-        return mu + sd * jax.random.normal(key, (), d)
-    mu, sd, lo, hi = ax.args
-    return mu + sd * jax.random.truncated_normal(key, (lo - mu) / sd, (hi - mu) / sd, (), d)
+@functools.partial(jax.jit, static_argnames=("kind",))
+def _draws(kind: str, seed, draws, tag, args):
+    def one(j):
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), j), tag)
+        d = jnp.float64
+        if kind == "uniform":
+            return jax.random.uniform(key, (), d, args[0], args[1])
+        if kind == "loguniform":
+            return jnp.exp(jax.random.uniform(key, (), d, jnp.log(args[0]), jnp.log(args[1])))
+        if kind == "normal":
+            return args[0] + args[1] * jax.random.normal(key, (), d)
+        mu, sd, lo, hi = args[0], args[1], args[2], args[3]
+        return mu + sd * jax.random.truncated_normal(key, (lo - mu) / sd, (hi - mu) / sd, (), d)
+
+    return jax.vmap(one)(draws)
 
 
 def sample_axis(ax: Axis, seed: int, draws: np.ndarray) -> np.ndarray:
-    """Monte-Carlo values of ``ax`` for the given draw indices (float64)."""
-    keys = jax.vmap(lambda j: axis_key(seed, j, ax.name))(jnp.asarray(draws, jnp.uint32))
-    return np.asarray(jax.vmap(lambda k: _sample(ax, k))(keys), dtype=np.float64)
+    """Monte-Carlo values of ``ax`` for the given draw indices (float64): value ``j`` is a
+    function of (seed, j, axis name) only."""
+    draws = np.asarray(draws)
+    pad = _bucket(draws.size)  # few distinct shapes: few compilations of the sampler
+    padded = np.concatenate([draws, np.zeros(pad - draws.size, draws.dtype)])
+    out = _draws(ax.kind, jnp.asarray(int(seed), jnp.uint32), jnp.asarray(padded, jnp.uint32),
+                 jnp.asarray(_tag(ax.name), jnp.uint32), jnp.asarray(ax.args, jnp.float64))
+    return np.asarray(out, dtype=np.float64)[: draws.size]
+
+
+def _bucket(n: int) -> int:
+    return max(1024, 1 << int(math.ceil(math.log2(max(n, 1)))))
 
 
 def design(axes: Sequence[Axis], samples: int = 0, seed: int = 0) -> Design:
@@ -279,9 +295,21 @@ def design(axes: Sequence[Axis], samples: int = 0, seed: int = 0) -> Design:
 
 def jitter_seeds(seed: int, draws: np.ndarray, base: int = 0) -> np.ndarray:
     """Per-scenario uint32 seeds of the delay jitter: a function of (seed, draw, base) only."""
-    keys = jax.vmap(lambda j: jax.random.fold_in(axis_key(seed, j, "plant.delay.seed"),
-                                                 base))(jnp.asarray(draws, jnp.uint32))
-    return np.asarray(jax.vmap(lambda k: jax.random.bits(k, (), jnp.uint32))(keys))
+    draws = np.asarray(draws)
+    padded = np.concatenate([draws, np.zeros(_bucket(draws.size) - draws.size, draws.dtype)])
+    return np.asarray(_seed_bits(jnp.asarray(int(seed), jnp.uint32),
+                                 jnp.asarray(padded, jnp.uint32),
+                                 jnp.asarray(_tag("plant.delay.seed"), jnp.uint32),
+                                 jnp.asarray(int(base), jnp.uint32)))[: draws.size]
+
+
+@jax.jit
+def _seed_bits(seed, draws, tag, base):
+    def one(j):
+        k = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), j), tag)
+        return jax.random.bits(jax.random.fold_in(k, base), (), jnp.uint32)
+
+    return jax.vmap(one)(draws)
 
 
 def knob_columns(dsg: Design, base: Mapping, *, follow: Mapping[str, str] | None = None,
@@ -294,7 +322,7 @@ def knob_columns(dsg: Design, base: Mapping, *, follow: Mapping[str, str] | None
     cols = {}
     for k, v in base.items():
         a = np.asarray(v)
-        if k in vector_knobs:
+        if k in vector_knobs or a.ndim >= 1:
             cols[k] = np.broadcast_to(a.astype(float).reshape(-1), (n, a.size)).copy()
         elif k == "plant.delay.seed":
             cols[k] = np.full((n,), int(v), np.uint32)
@@ -484,18 +512,24 @@ class Progress:
 
 
 def run_chunks(out: Path, fn: Callable, columns: Mapping[str, np.ndarray], chunk: int, *,
-               n_chunks: int | None = None, progress: bool = True, log=None) -> dict:
+               progress: bool = True, log=None, prepare: Callable | None = None,
+               stats: dict | None = None) -> dict:
     """Run ``fn`` over the scenario ``columns`` (arrays with leading axis S) in chunks.
 
     ``fn(cols) -> {name: array (chunk, ...)}`` sees fixed shapes (the last chunk is padded by
     repeating its last scenario; the padding is cut), so it compiles once. Chunk ``i`` goes to
     ``chunks/chunk_{i:05d}.npz`` atomically; finished chunks are read back, not recomputed.
+    ``prepare(example_cols) -> fn`` (optional) is called once, only when some chunk is left to
+    run, before the progress bar starts (the CLI compiles there, so the rate excludes it).
+    ``stats`` (a dict, optional) receives ``ran_scenarios`` and ``ran_chunks`` of this call.
     Returns the concatenated outputs (S rows)."""
     out = Path(out)
     S = len(next(iter(columns.values())))
     chunk = max(1, min(int(chunk), S))
     n_chunks = -(-S // chunk)
     parts, todo = {}, []
+    for stale in (out / "chunks").glob(".*.tmp"):  # left by a killed run mid-write
+        stale.unlink(missing_ok=True)
     for i in range(n_chunks):
         p = chunk_path(out, i)
         got = _load_npz(p) if p.exists() else None
@@ -507,6 +541,10 @@ def run_chunks(out: Path, fn: Callable, columns: Mapping[str, np.ndarray], chunk
     done_scn = sum(min((i + 1) * chunk, S) - i * chunk for i in parts)
     if log and parts and todo:
         log(f"fpjax-sweep: resuming: {len(parts)}/{n_chunks} chunks already done")
+    if todo and prepare is not None:
+        fn = prepare({k: v[:chunk] if len(v) >= chunk else v[np.minimum(np.arange(chunk),
+                                                                           len(v) - 1)]
+                      for k, v in columns.items()})
     bar = Progress(S, n_chunks, len(parts), done_scn, enabled=progress and bool(todo))
     try:
         for i in todo:
@@ -517,6 +555,9 @@ def run_chunks(out: Path, fn: Callable, columns: Mapping[str, np.ndarray], chunk
             atomic_savez(chunk_path(out, i), **res)
             parts[i] = res
             bar.update(hi - lo)
+            if stats is not None:
+                stats["ran_scenarios"] = stats.get("ran_scenarios", 0) + hi - lo
+                stats["ran_chunks"] = stats.get("ran_chunks", 0) + 1
     finally:
         bar.close()
     keys = list(parts[0])

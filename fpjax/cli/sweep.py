@@ -179,10 +179,20 @@ def execute(cfg: DictConfig, out: Path, log=_log) -> dict:
         f"-> {out}")
     system = kind.system(cfg, p["scheme"])
     fn = _batch_fn(kind, system, p["T"], p["dtype"])
+    timing = {}
+
+    def compile_once(example):
+        t = time.perf_counter()
+        compiled = fn.lower(example).compile()
+        timing["compile_s"] = time.perf_counter() - t
+        log(f"fpjax-sweep: compiled in {timing['compile_s']:.1f} s")
+        return compiled
+
     t0 = time.perf_counter()
     raw = sw.run_chunks(out, fn, cols, chunk, progress=bool(cfg.sweep.get("progress", True)),
-                        log=log)
+                        log=log, prepare=compile_once, stats=timing)
     wall = time.perf_counter() - t0
+    run_s = wall - timing.get("compile_s", 0.0)
     table = {k: dsg.columns[k] for k in ("scenario", "grid", "draw")}
     for ax in dsg.axes:
         table[ax.name] = dsg.columns[ax.name]
@@ -197,8 +207,13 @@ def execute(cfg: DictConfig, out: Path, log=_log) -> dict:
     summary = {"controller": p["scheme"], "plant": str(cfg.plant.get("name", kind.name)),
                "reference": str(cfg.reference.get("name", "")), "fingerprint": p["fingerprint"],
                **sw.summarize(table, metric_names),
-               "wall_s_this_run": round(wall, 3), "steps": steps,
+               "wall_s_this_run": round(wall, 3),
+               "compile_s": round(timing.get("compile_s", 0.0), 3), "steps": steps,
                "scenario_steps": int(dsg.n) * steps}
+    if timing.get("ran_scenarios") and run_s > 0:
+        summary["scenarios_this_run"] = int(timing["ran_scenarios"])
+        summary["scenario_steps_per_s_this_run"] = float(
+            f"{timing['ran_scenarios'] * steps / run_s:.4g}")
     sw.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     n_traj = int(rep.get("trajectories", 64) or 0)
     if n_traj > 0:
