@@ -3,6 +3,7 @@
     python benchmarks/bench_tune.py cost      # gradient step cost as a multiple of a forward pass
     python benchmarks/bench_tune.py memory    # remat: compiled temp memory, and a 10^3 x 10^5 step
     python benchmarks/bench_tune.py optuna    # gradient tuning vs Hydra's Optuna sweeper
+    python benchmarks/bench_tune.py lechappe  # [4] on the sine over a wide (kp, ki) grid
     python benchmarks/bench_tune.py all
 
 Every number is measured on the machine it runs on (wall clock after compilation unless said).
@@ -81,17 +82,19 @@ def bench_cost(S=128, T=60.0, dt=1e-2):
     fwd = jax.jit(jax.vmap(lambda p: simulate(prob.system, p, T).acc))
     c_fwd, t_fwd = timeit(fwd, params)
     c_obj, t_obj = timeit(tn.loss, st.z, key, data)
-    c_step, t_step = timeit(lambda: tn.step(st, key, data))
     steps = int(round(T / dt))
     rec = {"what": "gradient step cost vs forward", "scheme": "proposed r=1",
            "knobs": ["kp", "ki", "p0"], "S": S, "T": T, "dt": dt, "steps": steps,
            "checkpoint_every": tu._checkpoint_every(prob),
-           "forward_s": t_fwd, "objective_s": t_obj, "grad_step_s": t_step,
-           "ratio_step_over_forward": t_step / t_fwd, "ratio_step_over_objective": t_step / t_obj,
-           "compile_s": {"forward": c_fwd - t_fwd, "objective": c_obj - t_obj,
-                         "grad_step": c_step - t_step},
+           "forward_s": t_fwd, "objective_s": t_obj,
+           "compile_s": {"forward": c_fwd - t_fwd, "objective": c_obj - t_obj},
            "forward_scenario_steps_per_s": S * steps / t_fwd,
            "device": str(jax.devices()[0])}
+    for mode in ("forward", "reverse"):
+        tm = tu.tuner(prob._replace(grad_mode=mode), tu.make_optimizer("adam", 0.05))
+        c_step, t_step = timeit(lambda: tm.step(st, key, data))
+        rec[mode] = {"grad_step_s": t_step, "ratio_step_over_forward": t_step / t_fwd,
+                     "ratio_step_over_objective": t_step / t_obj, "compile_s": c_step - t_step}
     print(json.dumps(rec, indent=1))
     return rec
 
@@ -104,16 +107,18 @@ def _temp_bytes(prob, data):
     return None if ma is None else int(ma.temp_size_in_bytes)
 
 
-def bench_memory(run_big=True):
+def bench_memory(run_big=True, big_mode="reverse"):
     """XLA's planned temp memory of the tuning step with and without remat, and one real step
     of 10^3 scenarios x 10^5 steps (dt = 1e-3, T = 100 s) with chunked remat."""
     rec = {"what": "memory of the tuning step", "compiled_temp_bytes": []}
-    for S, T, dt, ce, ch in ((64, 20.0, 1e-3, 0, 0), (64, 20.0, 1e-3, 20000, 0),
-                             (64, 20.0, 1e-3, 141, 0), (64, 20.0, 1e-3, 141, 16)):
+    for S, T, dt, ce, ch in ((64, 20.0, 1e-3, 20000, 0), (64, 20.0, 1e-3, 141, 0),
+                             (64, 20.0, 1e-3, 141, 16)):
         prob, data = problem(S, T, dt, ce, ch, h_max=1.6)
+        prob = prob._replace(grad_mode="reverse")
         t0 = time.perf_counter()
         b = _temp_bytes(prob, data)
-        label = ("no remat (one block)" if ce == 20000 else f"checkpoint_every={tu._checkpoint_every(prob)}") + \
+        label = ("reverse, no remat (one block)" if ce == 20000 else
+                 f"reverse, checkpoint_every={tu._checkpoint_every(prob)}") + \
             (f", scenario_chunk={ch}" if ch else "")
         rec["compiled_temp_bytes"].append({"S": S, "steps": int(round(T / dt)), "config": label,
                                            "temp_GiB": None if b is None else b / 2 ** 30,
@@ -122,6 +127,7 @@ def bench_memory(run_big=True):
     if run_big:
         S, T, dt = 1000, 100.0, 1e-3
         prob, data = problem(S, T, dt, checkpoint_every=1000, chunk=50, h_max=1.6)
+        prob = prob._replace(grad_mode=big_mode)
         tn = tu.tuner(prob, tu.make_optimizer("adam", 0.05))
         st = tn.init()
         b = _temp_bytes(prob, data)
@@ -131,6 +137,7 @@ def bench_memory(run_big=True):
         wall = time.perf_counter() - t0
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20  # KiB -> GiB
         rec["big"] = {"S": S, "steps": int(round(T / dt)), "checkpoint_every": 1000,
+                      "grad_mode": big_mode,
                       "scenario_chunk": 50, "temp_GiB": None if b is None else b / 2 ** 30,
                       "first_step_wall_s_incl_compile": wall, "peak_rss_GiB": rss,
                       "loss": float(info.loss),
@@ -202,6 +209,87 @@ def bench_optuna(n_trials=60, grad_steps=60, S=64, T=60.0, dt=1e-2):
     return res
 
 
+def _grid_eval(scheme, base, cols, T, dt, chunk=512):
+    from fpjax.simulate import run_in_chunks
+
+    system = fpjax.closed_loop(scheme, n=1, m=1, dt=dt, capacity=capacity_for(1.6, dt), r=1)
+    fn = jax.jit(jax.vmap(lambda p: simulate(system, p, T).metrics))
+    m = run_in_chunks(fn, tu.build_batch(base, cols, {}), chunk)
+    e = np.concatenate([np.asarray(x.rms_e_tail)[:, 0] for x in m])
+    e1 = np.concatenate([np.asarray(x.rms_e1_tail)[:, 0] for x in m])
+    return e, e1
+
+
+def bench_lechappe_grid(n=25, n_mc_grid=15, mc=64, T=60.0, tuned_json=None):
+    """[4] on the sine over a wide log grid of (kp, ki): (a) nominal Table II at dt = 1e-3;
+    (b) the Monte-Carlo uncertainty of Table II (``mc`` draws per gain pair, dt = 1e-2, CVaR0.9
+    of the tail RMS of e). Compared with the proposed controller (r = 1) at its default and at
+    its tuned gains (from fpjax-tune's metrics_before_after.json). Prop. 1: [4] makes x track
+    x_r(t - h); the grid's best e stays far above the proposed controller's."""
+    tuned_json = tuned_json or ROOT / "outputs/tune/must_show_proposed/metrics_before_after.json"
+    tuned = json.loads(Path(tuned_json).read_text())["tuned_values"] if Path(tuned_json).is_file() \
+        else None
+    base = dict(base_values(bound=1e4), **{"controller.p0": jnp.asarray(2.0)})
+    d_kp, d_ki = (2 + A) / B, 1 / B
+    out = {"what": "lechappe (kp, ki) grid on the sine vs proposed", "T": T}
+    kp = np.geomspace(1e-6, 3e-2, n)
+    ki = np.geomspace(1e-5, 3e-2, n)
+    KP, KI = [g.ravel() for g in np.meshgrid(kp, ki, indexing="ij")]
+    e, e1 = _grid_eval("lechappe", base, {"controller.kp": jnp.asarray(KP),
+                                          "controller.ki": jnp.asarray(KI)}, T, 1e-3)
+    i = int(np.nanargmin(e))
+    out["nominal_dt1e-3"] = {
+        "grid": {"kp": [1e-6, 3e-2], "ki": [1e-5, 3e-2], "n": n * n},
+        "lechappe_n_stable": int(np.isfinite(e).sum()),
+        "lechappe_best": {"rms_e_tail": float(e[i]), "rms_e1_tail": float(e1[i]),
+                          "kp": float(KP[i]), "ki": float(KI[i])},
+        "lechappe_default": dict(zip(("rms_e_tail", "rms_e1_tail"), (float(x[0]) for x in _grid_eval(
+            "lechappe", base, {"controller.kp": jnp.asarray([d_kp]),
+                               "controller.ki": jnp.asarray([d_ki])}, T, 1e-3)))),
+    }
+    for label, g in (("proposed_default", (d_kp, d_ki, 2.0)),
+                     ("proposed_tuned", None if tuned is None else (
+                         tuned["controller.kp"], tuned["controller.ki"], tuned["controller.p0"]))):
+        if g is None:
+            continue
+        pe, pe1 = _grid_eval("proposed", base, {"controller.kp": jnp.asarray([g[0]]),
+                                                "controller.ki": jnp.asarray([g[1]]),
+                                                "controller.p0": jnp.asarray([g[2]])}, T, 1e-3)
+        out["nominal_dt1e-3"][label] = {"rms_e_tail": float(pe[0]), "rms_e1_tail": float(pe1[0])}
+    # (b) Monte-Carlo: every gain pair on the same mc draws (common random numbers)
+    sampler, lo, hi = tu.sampler_of(RANGES)
+    draws = tu.sample_columns(sampler, jax.random.PRNGKey(1000003), mc, lo, hi)
+    kp = np.geomspace(1e-6, 3e-2, n_mc_grid)
+    ki = np.geomspace(1e-5, 3e-2, n_mc_grid)
+    KP, KI = [g.ravel() for g in np.meshgrid(kp, ki, indexing="ij")]
+    G = KP.size
+    rep = lambda v: jnp.repeat(jnp.asarray(v), mc)  # noqa: E731
+    tile = {k: jnp.tile(v, G) for k, v in draws.items()}
+    e, e1 = _grid_eval("lechappe", base, dict(tile, **{"controller.kp": rep(KP),
+                                                       "controller.ki": rep(KI)}), T, 1e-2)
+    e = np.where(np.isfinite(e), e, np.inf).reshape(G, mc)
+    cv = np.asarray([tu.cvar_np(r, 0.9) for r in e])
+    j = int(np.argmin(cv))
+    out["montecarlo_dt1e-2"] = {"grid": {"kp": [1e-6, 3e-2], "ki": [1e-5, 3e-2], "n": G},
+                                "draws": mc,
+                                "lechappe_best_cvar0.9": float(cv[j]),
+                                "lechappe_best_mean": float(np.mean(e[j])),
+                                "lechappe_best_gains": {"kp": float(KP[j]), "ki": float(KI[j])}}
+    for label, g in (("proposed_default", (d_kp, d_ki, 2.0)),
+                     ("proposed_tuned", None if tuned is None else (
+                         tuned["controller.kp"], tuned["controller.ki"], tuned["controller.p0"]))):
+        if g is None:
+            continue
+        pe, _ = _grid_eval("proposed", base, dict(draws, **{
+            "controller.kp": jnp.full((mc,), g[0]), "controller.ki": jnp.full((mc,), g[1]),
+            "controller.p0": jnp.full((mc,), g[2])}), T, 1e-2)
+        pe = np.where(np.isfinite(pe), pe, np.inf)
+        out["montecarlo_dt1e-2"][label] = {"cvar0.9": tu.cvar_np(pe, 0.9),
+                                           "mean": float(np.mean(pe))}
+    print(json.dumps(out, indent=1))
+    return out
+
+
 def main(argv):
     what = argv[1] if len(argv) > 1 else "all"
     OUT.mkdir(parents=True, exist_ok=True)
@@ -211,6 +299,11 @@ def main(argv):
         (OUT / "tune_memory.json").write_text(json.dumps(bench_memory(), indent=1))
     if what in ("memory_small",):
         (OUT / "tune_memory.json").write_text(json.dumps(bench_memory(False), indent=1))
+    if what in ("memory_big_forward",):
+        (OUT / "tune_memory_big_forward.json").write_text(json.dumps(
+            bench_memory(True, "forward"), indent=1))
+    if what in ("lechappe", "all"):
+        (OUT / "tune_lechappe_grid.json").write_text(json.dumps(bench_lechappe_grid(), indent=1))
     if what in ("optuna", "all"):
         (OUT / "tune_optuna.json").write_text(json.dumps(bench_optuna(), indent=1))
 

@@ -36,6 +36,7 @@ import time
 from typing import Callable, Mapping, NamedTuple, Sequence
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -332,6 +333,7 @@ class Problem(NamedTuple):
     checkpoint_every: int = 0  # 0: auto (≈ sqrt of the number of steps)
     scenario_chunk: int = 0  # 0: whole batch at once; else lax.map over checkpointed chunks
     dtype: object = jnp.float64
+    grad_mode: str = "auto"  # reverse | forward | auto (forward for <= FORWARD_MAX knobs)
 
 
 class Data(NamedTuple):
@@ -412,12 +414,48 @@ class StepInfo(NamedTuple):
     J_mean: jnp.ndarray
 
 
+FORWARD_MAX = 8
+GRAD_MODES = ("auto", "forward", "reverse")
+
+
+def value_and_grad_forward(f):
+    """``value_and_grad(f, has_aux=True)`` by forward mode: one JVP per tuned knob, vmapped
+    over the basis tangents (the primal is shared by the lanes, not recomputed). For a handful
+    of knobs through 10^4-10^5 scan steps this needs no stored trajectory at all (memory flat in
+    T) and, on CPU, costs a few forward passes where reverse mode costs tens."""
+
+    def g(z, *args):
+        flat, unravel = jax.flatten_util.ravel_pytree(z)
+        basis = jnp.eye(flat.size, dtype=flat.dtype)
+
+        def lane(v):
+            (out, aux), (dout, _) = jax.jvp(lambda zz: f(unravel(zz), *args), (flat,), (v,))
+            return out, aux, dout
+
+        outs, auxs, douts = jax.vmap(lane)(basis)
+        first = lambda a: a[0]  # noqa: E731  (identical across lanes)
+        return (first(outs), jax.tree_util.tree_map(first, auxs)), unravel(douts)
+
+    return g
+
+
+def grad_mode_of(prob: Problem) -> str:
+    if prob.grad_mode not in GRAD_MODES:
+        raise ValueError(f"unknown grad_mode {prob.grad_mode!r}; use one of {GRAD_MODES}")
+    if prob.grad_mode == "auto":
+        return "forward" if len(prob.specs) <= FORWARD_MAX else "reverse"
+    return prob.grad_mode
+
+
 def tuner(prob: Problem, optimizer) -> Tuner:
     """Factory: a jitted tuning step ``step(state, key, data)``. The scenarios of a step are
     drawn from ``key`` (pass ``fold_in(key, i)`` for fresh draws, the same key for common random
     numbers); nothing numeric is static, so the step compiles once."""
     loss = loss_fn(prob)
-    vg = jax.value_and_grad(loss, has_aux=True)
+    if grad_mode_of(prob) == "forward":
+        vg = value_and_grad_forward(loss)
+    else:
+        vg = jax.value_and_grad(loss, has_aux=True)
 
     def init():
         z = init_raw(prob.specs, prob.dtype)

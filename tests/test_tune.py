@@ -31,36 +31,47 @@ def _base(**over):
     return tu.base_arrays(tu.complete_values(v))
 
 
-@pytest.fixture(scope="module")
-def proposed():
-    """Proposed controller (r = 1) on the DC motor with a 1 s delay, 3 sampled scenarios,
-    dt = 1e-2, T = 8 s: one compiled step and one compiled loss shared by the tests below."""
+def _problem(grad_mode):
     dt, T = 1e-2, 8.0
     system = fpjax.closed_loop("proposed", n=1, m=1, dt=dt, capacity=capacity_for(1.2, dt), r=1)
     specs = (tu.ParamSpec("controller.kp", KP0), tu.ParamSpec("controller.ki", KI0),
              tu.ParamSpec("controller.p0", 2.0))
     sampler, lo, hi = tu.sampler_of({"plant.da_rel": (-0.3, 0.3), "plant.db_rel": (-0.2, 0.2),
                                      "disturbance.d": (0.0, 10.0)})
-    prob = tu.Problem(system, specs, sampler, T, 3, cost="ise", risk="mean", checkpoint_every=50)
+    prob = tu.Problem(system, specs, sampler, T, 3, cost="ise", risk="mean", checkpoint_every=50,
+                      grad_mode=grad_mode)
     tn = tu.tuner(prob, tu.make_optimizer("adam", 0.05))
     data = tu.Data(_base(), tu.objective_nums(cap=1e12), lo, hi)
     return tn, data
 
 
-def test_gradient_matches_central_differences(proposed):
-    """d(mean ISE)/d(kp, ki, p0) through the whole delayed loop vs central differences."""
+@pytest.fixture(scope="module")
+def proposed():
+    """Proposed controller (r = 1) on the DC motor with a 1 s delay, 3 sampled scenarios,
+    dt = 1e-2, T = 8 s: one compiled step (forward-mode gradients, the default for a few knobs)
+    and one compiled loss shared by the tests below."""
+    return _problem("auto")
+
+
+@pytest.mark.parametrize("mode", ["forward", "reverse"])
+def test_gradient_matches_central_differences(proposed, mode):
+    """d(mean ISE)/d(kp, ki, p0) through the whole delayed loop vs central differences, for
+    forward mode (JVP lanes) and reverse mode (jax.checkpoint blocks)."""
     tn, data = proposed
+    step = tn.step if mode == "forward" else _problem("reverse")[0].step
     key = jax.random.PRNGKey(3)
     st = tn.init()
-    _, info = tn.step(st, key, data)
+    _, info = step(st, key, data)
     h = 1e-4  # in the log coordinates: relative steps of 1e-4
     for knob in ("controller.kp", "controller.ki", "controller.p0"):
         zp = dict(st.z, **{knob: st.z[knob] + h})
         zm = dict(st.z, **{knob: st.z[knob] - h})
         fd = (float(tn.loss(zp, key, data)[0]) - float(tn.loss(zm, key, data)[0])) / (2 * h)
         g = float(info.grad[knob])
+        rel = abs(g - fd) / abs(fd)
+        print(f"{mode} {knob}: grad {g:.10g} fd {fd:.10g} rel.err {rel:.2e}")
         assert abs(g) > 0
-        assert abs(g - fd) / abs(fd) < 1e-5, (knob, g, fd)
+        assert rel < 1e-5, (knob, g, fd)
 
 
 def test_step_compiles_once_and_reduces_loss(proposed):

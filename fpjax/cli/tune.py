@@ -345,7 +345,13 @@ def plots(out, hist, before, after, summ, cfg, scheme):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    ax.plot(hist["step"], hist["loss"], lw=1.2)
+    ax.plot(hist["step"], hist["loss"], lw=1.0, alpha=0.6, label="objective of the step's batch")
+    if len(hist["loss"]) >= 10 and cfg.tune.fresh:
+        w = 5  # fresh batches are noisy: show a centred running mean too
+        sm = np.convolve(hist["loss"], np.ones(w) / w, mode="valid")
+        ax.plot(np.asarray(hist["step"][w // 2: w // 2 + sm.size]), sm, lw=1.8,
+                label=f"running mean ({w})")
+    ax.legend(fontsize=8)
     ax.set_yscale("log")
     ax.set_xlabel("optimiser step")
     ax.set_ylabel(f"{cfg.tune.risk} of {cfg.tune.cost}" + (" (fresh batch)" if cfg.tune.fresh
