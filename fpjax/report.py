@@ -85,8 +85,16 @@ def find_jobs(root: Path) -> list[Path]:
     root = Path(root)
     if (root / "manifest.json").exists():
         return [root]
-    return sorted(p.parent for p in root.rglob("manifest.json")
-                  if (p.parent / "results.npz").exists())
+    found = [p.parent for p in root.rglob("manifest.json") if (p.parent / "results.npz").exists()]
+
+    def order(d):  # the order the jobs were started in (a multirun's job order)
+        try:
+            return (float(json.loads((d / "manifest.json").read_text()).get("created", 0)),
+                    str(d))
+        except (OSError, ValueError):
+            return (0.0, str(d))
+
+    return sorted(found, key=order)
 
 
 def _labels(jobs: Sequence[Job]) -> None:
@@ -222,7 +230,8 @@ def heatmaps(jobs: Sequence[Job], metric: str, path: Path, *, overlay=None, mark
     ncol = len(jobs) + (1 if extra else 0)
     ncols = min(ncol, 3)
     nrows = math.ceil(ncol / ncols)
-    fig, axs = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.9 * nrows), squeeze=False)
+    fig, axs = plt.subplots(nrows, ncols, figsize=(4.8 * ncols + 1.0, 4.0 * nrows),
+                            squeeze=False, layout="constrained")
     axs = axs.ravel()
     mesh = None
     for ax, job, (vals, med, fail) in zip(axs, jobs, data):
@@ -267,13 +276,14 @@ def heatmaps(jobs: Sequence[Job], metric: str, path: Path, *, overlay=None, mark
         ax.set_yscale("log" if ys_log else "linear")
         ax.set_xlabel(_axis_label(ga[0]["name"]))
         ax.set_ylabel(_axis_label(ga[1]["name"]))
-        ax.set_title("stability boundaries (stable side: < 50 % diverged)", fontsize=10)
+        ax.set_title("stability boundaries of all jobs\n(stable side: < 50 % diverged)",
+                     fontsize=9)
         ax.legend(fontsize=7, loc="best")
         ax.grid(alpha=0.3)
     for ax in axs[ncol:]:
         ax.axis("off")
     if mesh is not None:
-        fig.colorbar(mesh, ax=list(axs[: len(jobs)]), shrink=0.85,
+        fig.colorbar(mesh, ax=list(axs), shrink=0.8, location="right",
                      label=f"{metric} (median over draws)" if jobs[0].manifest["samples"] > 1
                      else metric)
     fig.savefig(path, dpi=110, bbox_inches="tight")
@@ -360,7 +370,7 @@ def line_plots(jobs: Sequence[Job], metric: str, path: Path) -> None:
 
 def cdfs(jobs: Sequence[Job], path: Path) -> list[str]:
     """Empirical CDF of each metric per job (over the scenarios that did not diverge)."""
-    names = [m for m in METRICS if m in jobs[0].table]
+    names = [c for c in jobs[0].table if c.split(".")[0] in METRICS]
     ncols = min(3, len(names))
     nrows = math.ceil(len(names) / ncols)
     fig, axs = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.4 * nrows), squeeze=False)
@@ -395,8 +405,9 @@ def _masked_error(job: Job):
     """e(t) = x - x_r of the recorded trajectories (first component), NaN after divergence."""
     tr = job.traj
     t = np.asarray(tr["t"], float)
-    e = (np.asarray(tr["x"]) - np.asarray(tr["x_r"]))
-    e = e[..., 0] if e.ndim == 3 else e
+    x, xr = np.asarray(tr["x"]), np.asarray(tr["x_r"])
+    # first component of each (x position for the UAV, whose x_r has fewer entries than x)
+    e = (x[..., 0] if x.ndim == 3 else x) - (xr[..., 0] if xr.ndim == 3 else xr)
     td = np.asarray(job.table["t_diverge"], float)[tr["idx"]]
     e = np.where(t[None, :] >= td[:, None] - 1e-12, np.nan, e)
     return t, e
@@ -551,9 +562,12 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str = "md", metric: st
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rep = jobs[0].cfg.get("report", {}) or {}
-    metric = metric or str(rep.get("metric", "rms_e_tail"))
-    if metric not in jobs[0].table:
-        raise KeyError(f"metric {metric!r} not in the results; available: "
+    from fpjax.sweep import resolve_metric
+
+    asked = metric or str(rep.get("metric", "rms_e_tail"))
+    metric = resolve_metric(asked, list(jobs[0].table))
+    if metric is None:
+        raise KeyError(f"metric {asked!r} not in the results; available: "
                        f"{[k for k in jobs[0].table if k not in ('scenario', 'grid', 'draw')]}")
     overlay = overlay if overlay is not None else rep.get("overlay")
     marks = marks if marks is not None else (rep.get("marks") or [])
@@ -570,8 +584,8 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str = "md", metric: st
     notes_cfg = _get(j0.cfg, "sweep.notes")
     if notes_cfg:
         md += [str(notes_cfg).strip(), ""]
-    metrics = [m for m in ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae")
-               if m in j0.table]
+    metrics = [c for c in j0.table if c.split(".")[0] in ("rms_e_tail", "rms_e1_tail",
+                                                           "max_abs_e_tail", "iae")]
     md += ["## Summary", "", "Percentiles over the scenarios that did not diverge.", ""]
     md += _summary_table(jobs, metrics) + [""]
     figs = []

@@ -596,6 +596,17 @@ def read_table(out: Path) -> dict:
         return {k: z[k] for k in z.files}
 
 
+def resolve_metric(name: str, columns: Sequence[str]) -> str | None:
+    """A metric column by name: exact, or the first component (``rms_e_tail`` →
+    ``rms_e_tail.x`` for a plant with several outputs); None if absent."""
+    if name in columns:
+        return name
+    for c in columns:
+        if c.startswith(name + "."):
+            return c
+    return None
+
+
 PCTS = (5, 50, 95)
 
 

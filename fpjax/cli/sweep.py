@@ -97,6 +97,14 @@ def plan(cfg: DictConfig) -> dict:
         from fpjax.validate import check_params
 
         check_params(params, dt=dt, capacity=cap, batched=True)
+    rep = cfg.get("report", None) or {}
+    outs = tuple(getattr(kind, "output_names", ("x",)))
+    metric_cols = [m for m in _METRICS if m in ("t_diverge", "effort")] + [
+        f"{m}.{o}" if len(outs) > 1 else m for m in _METRICS[:5] for o in outs]
+    metric = str(rep.get("metric", "rms_e_tail"))
+    if sw.resolve_metric(metric, metric_cols) is None and metric != "effort":
+        raise FpjaxInputError(f"report.metric={metric} is not a metric; choose one of "
+                              f"{list(dict.fromkeys(_METRICS + tuple(metric_cols)))}")
     T = float(cfg.T)
     chunk = int(cfg.sweep.get("chunk", 256))
     if chunk < 1:
@@ -162,7 +170,8 @@ def execute(cfg: DictConfig, out: Path, log=_log) -> dict:
     mpath = out / "manifest.json"
     if mpath.exists():
         old = json.loads(mpath.read_text())
-        if old.get("fingerprint") == p["fingerprint"] and old.get("complete"):
+        if (old.get("fingerprint") == p["fingerprint"] and old.get("complete")
+                and (out / "summary.json").exists() and (out / "results.npz").exists()):
             log(f"fpjax-sweep: {out} is complete (fingerprint {p['fingerprint']}): nothing to do")
             return json.loads((out / "summary.json").read_text())
     manifest = {"fingerprint": p["fingerprint"], "n_scenarios": dsg.n, "chunk": p["chunk"],
@@ -170,7 +179,7 @@ def execute(cfg: DictConfig, out: Path, log=_log) -> dict:
                 "axes": [{"name": a.name, "kind": a.kind, "args": list(a.args)}
                          for a in dsg.axes],
                 "grid_shape": list(dsg.grid_shape), "samples": dsg.samples, "seed": dsg.seed,
-                "T": p["T"], "dt": p["dt"], "complete": False}
+                "T": p["T"], "dt": p["dt"], "complete": False, "created": time.time()}
     manifest = sw.open_manifest(out, manifest)
     _write_config(out, p["resolved"])
     chunk = int(manifest["chunk"])
@@ -237,10 +246,7 @@ def _trajectories(cfg, p, table, out, n_traj, rep, system, log):
 
     from fpjax import sweep as sw
 
-    metric = str(rep.get("metric", "rms_e_tail"))
-    if metric not in table:
-        raise FpjaxInputError(f"report.metric={metric} is not a metric; choose one of "
-                              f"{[k for k in table if k.split('.')[0] in _METRICS]}")
+    metric = sw.resolve_metric(str(rep.get("metric", "rms_e_tail")), list(table))
     steps = int(round(p["T"] / p["dt"]))
     rec = rep.get("record_every", None)
     rec = max(1, steps // 1000) if rec in (None, 0) else int(rec)
@@ -268,7 +274,8 @@ def _trajectories(cfg, p, table, out, n_traj, rep, system, log):
     log(f"fpjax-sweep: recorded {idx.size} trajectories (every {rec} steps)")
 
 
-_METRICS = ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae", "ise", "t_diverge", "effort")
+_METRICS = ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae", "ise", "t_diverge",
+            "effort")
 
 
 def _outdir(cfg) -> Path:

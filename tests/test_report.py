@@ -1,0 +1,112 @@
+"""fpjax.report and fpjax-report: the analytic overlays against independent numbers (methods.md
+§3 peak gains; the closed-form delay margin of a P loop, confirmed by simulation through
+fpjax-sweep), and the reports of a 2-D multirun (controllers side by side) and a Monte-Carlo
+sweep (CDFs, e(t) bands, worst cases)."""
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fpjax import report
+from fpjax import sweep as sw
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+A, B = -1.0 / 1.1, 894.0 / 1.1
+
+
+@pytest.mark.parametrize("r, p0, peak", [(0, 1.0, 1.0), (0, 10.0, 1.0), (1, 1.0, 1.6),
+                                         (1, 10.0, 6.0), (2, 1.0, 2.6), (2, 2.0, 4.3),
+                                         (2, 5.0, 11.8), (2, 10.0, 32.0)])
+def test_small_gain_bound_matches_methods_peaks(r, p0, peak):
+    # methods.md §3: peak |G(jω)| for h = 1, binomial gains (two significant digits)
+    got = 1.0 / report.small_gain_bound([p0], r, 1.0)[0]
+    assert got == pytest.approx(peak, rel=0.05, abs=0.05)
+
+
+def test_pi_delay_margin_closed_form():
+    # P control of x' = a x + b u(t-h): |L| = 1 at w = sqrt((kb)^2 - a^2),
+    # h* = (pi - atan(w/|a|))/w; no crossover (kb < |a|) means stable for every delay
+    for kp in (2e-3, 5e-3, 2e-2):
+        w = math.sqrt((kp * B) ** 2 - A ** 2)
+        h_star = (math.pi - math.atan(w / abs(A))) / w
+        assert report.pi_delay_margin([kp], 0.0, A, B)[0] == pytest.approx(h_star, rel=1e-3)
+    assert np.isinf(report.pi_delay_margin([1e-3], 0.0, A, B)[0])
+
+
+def _sweep(cwd, *args, multirun=False):
+    cmd = [sys.executable, "-m", "fpjax.cli.sweep", *(["-m"] if multirun else []), *args,
+           "sweep.progress=false"]
+    proc = subprocess.run(cmd, env=ENV, capture_output=True, text=True, cwd=cwd, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def test_delay_margin_sweep_agrees_with_analysis(tmp_path):
+    """fpjax-sweep on the pi scheme (P only, exact model, no disturbance): stable below the
+    analytic delay margin, divergent above it; the report overlays the same curve."""
+    kp = 5e-3
+    h_star = report.pi_delay_margin([kp], 0.0, A, B)[0]
+    hs = [round(0.8 * h_star, 3), round(1.2 * h_star, 3)]
+    out = tmp_path / "pi"
+    _sweep(tmp_path, "study=pi_map", "plant=dcmotor_nominal", "disturbance=none", "T=60",
+           "dt=0.005", "controller.ki=0.0", "reference.levels=[100.0]", "reference.amp=0.0",
+           "sim.bound=1000.0",
+           f"sweep.axes={{plant: {{h: {{values: {hs}}}}}, controller: {{kp: {{values: [{kp}, "
+           f"{2 * kp}]}}}}}}", "report.trajectories=4", f"hydra.run.dir={out}")
+    t = sw.read_table(out)
+    div = dict(zip(zip(t["plant.h"], t["controller.kp"]), t["diverged"]))
+    assert not div[(hs[0], kp)] and div[(hs[1], kp)]
+    assert div[(hs[1], 2 * kp)]  # a larger gain has a smaller margin
+    text = (out / "report.md").read_text()
+    assert "delay margin of the continuous PI loop" in text
+    assert (out / "heatmap.png").stat().st_size > 10_000
+
+
+def test_multirun_report_side_by_side(tmp_path):
+    _sweep(tmp_path, "controller=lechappe,fsa", "T=3", "dt=0.01",
+           "sweep.axes={controller: {h_ratio: {values: [0.5, 1.0, 1.5]}}, "
+           "plant: {h: {values: [0.5, 1.0]}}}", "report.trajectories=0",
+           f"hydra.sweep.dir={tmp_path / 'mr'}", multirun=True)
+    jobs = report.find_jobs(tmp_path / "mr")
+    assert len(jobs) == 2 and {j.name for j in jobs} == {"controller=lechappe", "controller=fsa"}
+    proc = subprocess.run([sys.executable, "-m", "fpjax.cli.report", str(tmp_path / "mr")],
+                          env=ENV, capture_output=True, text=True, timeout=200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = (tmp_path / "mr" / "report.md").read_text()
+    assert "| fsa | 6 |" in text and "| lechappe | 6 |" in text
+    assert "Range of ĥ / h" in text and (tmp_path / "mr" / "heatmap.png").exists()
+    # html output and a bad directory
+    html = report.build_report(jobs, tmp_path / "html", fmt="html")
+    assert html.name == "report.html" and "<table>" in html.read_text()
+    bad = subprocess.run([sys.executable, "-m", "fpjax.cli.report", str(tmp_path)], env=ENV,
+                         capture_output=True, text=True, timeout=100)
+    assert bad.returncode == 0  # tmp_path holds the multirun below it: found recursively
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    bad = subprocess.run([sys.executable, "-m", "fpjax.cli.report", str(empty)], env=ENV,
+                         capture_output=True, text=True, timeout=100)
+    assert bad.returncode == 2 and "no finished sweep" in bad.stderr
+
+
+def test_monte_carlo_report(tmp_path):
+    out = tmp_path / "mc"
+    _sweep(tmp_path, "study=mc_table2", "sweep.samples=48", "T=4", "dt=0.01", "sweep.chunk=16",
+           "report.trajectories=12", "report.worst=3", "controller=proposed",
+           f"hydra.run.dir={out}")
+    t = sw.read_table(out)
+    assert len(t["scenario"]) == 48
+    with np.load(out / "traj.npz") as z:
+        assert z["x"].shape[0] == 12 and z["worst"].sum() == 3
+        assert set(sw.worst_indices(t, "rms_e_tail", 3)) <= set(z["idx"].tolist())
+    text = (out / "report.md").read_text()
+    for f in ("cdf.png", "error_bands.png", "worst.png"):
+        assert (out / f).stat().st_size > 5_000 and f in text
+    assert text.count("| no |") + text.count("| yes |") >= 3  # the worst-case rows
+    summ = report.Job(out).summary
+    assert 0.0 <= summ["failure_rate"] <= 1.0
+    assert summ["metrics"]["rms_e_tail"]["p5"] <= summ["metrics"]["rms_e_tail"]["p95"]
