@@ -153,7 +153,7 @@ def bench_optuna(n_trials=60, grad_steps=60, S=64, T=60.0, dt=1e-2):
     common = [f"tune.batch={S}", f"T={T}", f"dt={dt}", "tune.cap=3000", "tune.tau=3.0",
               "tune.seed=0"]
     res = {"what": "gradient tuning vs Optuna sweeper", "S": S, "T": T, "dt": dt}
-    gdir = OUT / "tune_grad_run"
+    gdir = ROOT / "outputs" / "bench_tune" / "grad_run"  # run dirs stay out of git
     t0 = time.time()
     cmd = [sys.executable, "-m", "fpjax.cli.tune", "controller.r=1", "controller.p0=2",
            "tune/params=gains_observer", f"tune.steps={grad_steps}", "tune.fresh=false",
@@ -167,7 +167,7 @@ def bench_optuna(n_trials=60, grad_steps=60, S=64, T=60.0, dt=1e-2):
     res["grad"] = {"wall_s": [startup + w for w in h["wall"]], "best": best.tolist(),
                    "total_s": grad_total, "final": h["final"],
                    "objective_end": h["objective_first_batch_end"]}
-    odir = OUT / "tune_optuna_run"
+    odir = ROOT / "outputs" / "bench_tune" / "optuna_run"
     t0 = time.time()
     cmd = [sys.executable, "-m", "fpjax.cli.tune", "--config-name", "tune_optuna", "-m",
            f"hydra.sweeper.n_trials={n_trials}", f"hydra.sweep.dir={odir}"] + common
@@ -290,6 +290,27 @@ def bench_lechappe_grid(n=25, n_mc_grid=15, mc=64, T=60.0, tuned_json=None):
     return out
 
 
+def bench_heldout(n=2048, T=60.0, dt=1e-3, seed=7, run_dir=None):
+    """A larger held-out check of a finished fpjax-tune run: before/after on ``n`` fresh
+    scenarios (another seed than the run's own held-out set) at ``dt``."""
+    run_dir = Path(run_dir or ROOT / "outputs/tune/must_show_proposed")
+    mb = json.loads((run_dir / "metrics_before_after.json").read_text())
+    system = fpjax.closed_loop("proposed", n=1, m=1, dt=dt, capacity=capacity_for(1.6, dt), r=1)
+    sampler, lo, hi = tu.sampler_of(RANGES)
+    cols = tu.sample_columns(sampler, jax.random.PRNGKey(seed), n, lo, hi)
+    base = base_values(bound=1e4)
+    cache: dict = {}
+    out = {"what": "held-out before/after, larger set", "run": str(run_dir.relative_to(ROOT)),
+           "n": n, "T": T, "dt": dt, "seed": seed}
+    for label, vals in (("before", mb["initial_values"]), ("after", mb["tuned_values"])):
+        ev = tu.evaluate(system, T, base, cols, vals, chunk=512, cost="tail_rms", fn_cache=cache)
+        out[label] = tu.summarise(ev, 0.9)
+        out[label].update({f"cost_cvar{a:g}": tu.cvar_np(ev["cost"], a) for a in (0.5, 0.95, 0.99)})
+        out[label]["cost_p99"] = float(np.quantile(ev["cost"], 0.99))
+    print(json.dumps(out, indent=1))
+    return out
+
+
 def main(argv):
     what = argv[1] if len(argv) > 1 else "all"
     OUT.mkdir(parents=True, exist_ok=True)
@@ -304,8 +325,11 @@ def main(argv):
             bench_memory(True, "forward"), indent=1))
     if what in ("lechappe", "all"):
         (OUT / "tune_lechappe_grid.json").write_text(json.dumps(bench_lechappe_grid(), indent=1))
+    if what in ("heldout", "all"):
+        (OUT / "tune_heldout_2048.json").write_text(json.dumps(bench_heldout(), indent=1))
     if what in ("optuna", "all"):
-        (OUT / "tune_optuna.json").write_text(json.dumps(bench_optuna(), indent=1))
+        n = int(argv[2]) if len(argv) > 2 else 60
+        (OUT / "tune_optuna.json").write_text(json.dumps(bench_optuna(n_trials=n), indent=1))
 
 
 if __name__ == "__main__":

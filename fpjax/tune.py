@@ -17,8 +17,10 @@ Pure JAX + optax (no Hydra). The pieces:
   divergence barrier. Diverged scenarios stay finite because the simulator freezes them.
 - :func:`aggregate` — ``mean``, ``cvar`` (mean of the worst ``1-α`` fraction, exact for a finite
   sample, α traced) or ``lse`` (smooth worst case ``τ log mean e^{L/τ}``).
-- :func:`tuner` — builds ``init`` and a once-jitted ``step`` (value, grad, optax update), with
-  ``jax.checkpoint`` per time block and per scenario chunk for long horizons.
+- :func:`tuner` — builds ``init`` and a once-jitted ``step`` (value, grad, optax update).
+  Gradients by forward mode for a few knobs (one JVP lane per knob, vmapped: no stored
+  trajectory, memory flat in T) or by reverse mode with ``jax.checkpoint`` per time block and,
+  optionally, per scenario chunk (``lax.map`` over rematerialised chunks) for long horizons.
 - :func:`evaluate` — held-out Monte-Carlo metrics of given knob values.
 
 Barrier design. During tuning the divergence bound is raised (``train_bound``, default 1e100

@@ -126,9 +126,12 @@ def _check(cfg, scheme, specs, ranges, values):
 def _problem(cfg, system, specs, sampler, dtype, T, batch):
     from fpjax import tune as tu
 
+    mode = str(cfg.tune.get("grad_mode", "auto"))
+    if mode not in tu.GRAD_MODES:
+        raise FpjaxInputError(f"tune.grad_mode={mode} is unknown; use one of {tu.GRAD_MODES}")
     return tu.Problem(system, specs, sampler, float(T), int(batch), str(cfg.tune.cost),
                       str(cfg.tune.risk), int(cfg.tune.checkpoint_every),
-                      int(cfg.tune.scenario_chunk), dtype)
+                      int(cfg.tune.scenario_chunk), dtype, mode)
 
 
 def _train_bound(cfg, dtype):

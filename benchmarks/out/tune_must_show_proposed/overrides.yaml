@@ -1,0 +1,11 @@
+- controller=proposed
+- controller.r=1
+- controller.p0=2
+- tune/params=gains_observer
+- tune/optimizer=adam_cosine
+- tune.steps=60
+- tune.batch=128
+- T=60
+- eval.n=256
+- eval.dt=0.001
+- tune.log_every=5
