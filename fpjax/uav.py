@@ -225,6 +225,25 @@ class CtrlOut(NamedTuple):
 WIDTH = 13
 
 
+def window_sums_update(S0, S1, w_new, w_old, N):
+    """Slide ``S0 = Σ_{j=1..N} w_{k-j}`` and ``S1 = Σ_{j=1..N} j w_{k-j}`` by one step:
+    ``w_new = w_{k-1}`` enters with weight 1, every weight grows by 1, ``w_old = w_{k-1-N}``
+    leaves (weight N + 1). Polynomial weights: round-off grows only slowly (no hidden pole)."""
+    Nf = N.astype(S0.dtype)
+    return S0 + w_new - w_old, S1 + S0 + w_new - (Nf + 1.0) * w_old
+
+
+def double_integrator_prediction(q, qd, S0, S1, w_old, h, N, f, dt):
+    """``X_p2 = e^{Aĥ}[q; q'] + ∫_{t-ĥ}^{t} e^{A(t-s)} B w(s) ds`` per axis for
+    ``A = [[0,1],[0,0]]``, ``B = [0,1]ᵀ``, ``w`` held over each step, ``ĥ = (N + f) dt``: the
+    exact sum ``Σ_j W_j w_{k-j}``, ``W_j = [(j - 1/2) dt², dt]ᵀ`` (methods.md §0), plus the
+    fractional piece ``e^{A N dt} Γ(f dt) B w_{k-N-1} = [(f²/2 + N f) dt², f dt]ᵀ w_{k-N-1}``."""
+    Nf = N.astype(q.dtype)
+    Iq = dt * dt * (S1 - 0.5 * S0) + (0.5 * f * f + Nf * f) * dt * dt * w_old
+    Iv = dt * S0 + f * dt * w_old
+    return q + h * qd + Iq, qd + Iv
+
+
 def uav_controller(scheme: str, dt: float, capacity: int, *, r: int = 2,
                    gain_rule: str = "binomial", resync_every: int | None = None):
     """Factory (structure only) of the controller (19) (``scheme="proposed"``) or the baseline
@@ -277,9 +296,7 @@ def uav_controller(scheme: str, dt: float, capacity: int, *, r: int = 2,
         buf = line.push(s.buf, km1, jnp.concatenate([s.u_prev, w_prev, s.U1_prev[None]]))
         row_N = line.tap(buf, km1, c.N)  # step k-1-N̂
         w_old = row_N[6:12]
-        Nf = c.N.astype(dtype)
-        S0 = s.S0 + w_prev - w_old
-        S1 = s.S1 + s.S0 + w_prev - (Nf + 1.0) * w_old
+        S0, S1 = window_sums_update(s.S0, s.S1, w_prev, w_old, c.N)
         S0, S1 = lax.cond(jnp.mod(k, period) == 0, lambda: direct_sums(c, buf, km1),
                           lambda: (S0, S1))
         # disturbance predictor over [t_{k-1}, t_k]
@@ -295,12 +312,8 @@ def uav_controller(scheme: str, dt: float, capacity: int, *, r: int = 2,
         Z = obs_step(c.obs, s.Z, (k, s.vel_prev[:, None], vel[:, None], u_a[:, None],
                                   u_b[:, None]))
         dhat = obs_est(c.obs, Z, vel[:, None])[0][:, 0]
-        # X_p2 per axis: e^{Aĥ}[q; q'] + exact sum (+ fractional piece of ĥ)
-        hm, fr = p.h_model, c.f
-        Iq = dt * dt * (S1 - 0.5 * S0) + (0.5 * fr * fr + Nf * fr) * dt * dt * w_old
-        Iv = dt * S0 + fr * dt * w_old
-        Xq = q + hm * vel + Iq
-        Xv = vel + Iv
+        hm = p.h_model
+        Xq, Xv = double_integrator_prediction(q, vel, S0, S1, w_old, hm, c.N, c.f, dt)
         # position loop
         tau = t + hm if sch.preview else t
         pd, vd, ad = uav_reference(p.reference, tau)

@@ -202,9 +202,16 @@ def run_uav_experiment(cfg: DictConfig, outdir, log=None) -> list[dict]:
     rec = int(cfg.get("record_every", 0) or 0)
     T = float(cfg.T)
     entries, traces = [], []
+    compiled = {}  # runs that share a structure (variants of one scheme) share one program
     for run in runs:
-        system = UAV.system(run["cfg"], run["scheme"])
-        fn = jax.jit(lambda p, system=system: uav.simulate_uav(system, p, T, record_every=rec))
+        rc = run["cfg"]
+        key = (run["scheme"], int(rc.controller.get("r", 2)), str(rc.controller.get(
+            "gain_rule", "binomial")), int(rc.plant.get("substeps", 1)))
+        if key not in compiled:
+            system = UAV.system(rc, run["scheme"])
+            compiled[key] = (system, jax.jit(
+                lambda p, system=system: uav.simulate_uav(system, p, T, record_every=rec)))
+        system, fn = compiled[key]
         t0 = time.perf_counter()
         res = jax.block_until_ready(fn(run["params"]))
         wall = time.perf_counter() - t0

@@ -1,0 +1,222 @@
+"""The multirotor study (seed §IV-B): model (18), predictor sums, hover, RK4 order, the
+proposed controller (19) against the [7] baseline, batches over delays, the CLI outputs."""
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fpjax import uav
+from fpjax.nonlinear import NLPlantParams, rk4_plant
+from fpjax.predictor import ModelParams, predictor
+from fpjax.observer import ObserverParams
+from fpjax.validate import FpjaxInputError, capacity_for
+
+DT = 0.01
+CAP = capacity_for(2.0, DT)
+_FNS = {}
+
+
+def sim_fn(scheme, T, record_every=0):
+    """One jitted simulator per (scheme, T): tests share compiled programs."""
+    key = (scheme, T, record_every)
+    if key not in _FNS:
+        loop = uav.uav_loop(scheme, dt=DT, capacity=CAP)
+        _FNS[key] = jax.jit(lambda p: uav.simulate_uav(loop, p, T, record_every=record_every))
+    return _FNS[key]
+
+
+def numpy_field(x, u, g=9.81, c=0.01, I=(0.032, 0.032, 0.064), d=(-0.3,) * 3 + (-0.2,) * 3):
+    """Independent NumPy transcription of the corrected model (18) (methods.md §7)."""
+    x = np.asarray(x, float)
+    v, (phi, th, psi), (p, q, r) = x[3:6], x[6:9], x[9:12]
+    Re3 = np.array([np.cos(phi) * np.sin(th) * np.cos(psi) + np.sin(phi) * np.sin(psi),
+                    np.cos(phi) * np.sin(th) * np.sin(psi) - np.sin(phi) * np.cos(psi),
+                    np.cos(phi) * np.cos(th)])
+    acc = Re3 * u[0] - np.array([0, 0, g]) - c * v + np.asarray(d[:3])
+    Ixx, Iyy, Izz = I
+    ang = np.array([u[1] - c * p + (Iyy - Izz) / Ixx * q * r,
+                    u[2] - c * q + (Izz - Ixx) / Iyy * p * r,
+                    u[3] - c * r + (Ixx - Iyy) / Izz * p * q]) + np.asarray(d[3:])
+    return np.concatenate([v, acc, x[9:12], ang])
+
+
+def test_vector_field_matches_numpy_model_and_mixing():
+    p = uav.uav_params().plant.f
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x = rng.normal(size=12) * 0.5
+        u = np.array([9.81, 0, 0, 0]) + rng.normal(size=4)
+        np.testing.assert_allclose(np.asarray(uav.uav_vector_field(p, jnp.asarray(x),
+                                                                   jnp.asarray(u))),
+                                   numpy_field(x, u), rtol=1e-13, atol=1e-13)
+    lam = uav.mixing_matrix()
+    F = uav.motor_forces(uav.hover_input(9.81), lam)
+    np.testing.assert_allclose(np.asarray(F), 9.81 / (4 * 1.11) * np.ones(4), rtol=1e-14)
+    x = jnp.asarray(rng.normal(size=12))
+    mp = uav.MotorPhys(p, lam)
+    np.testing.assert_allclose(np.asarray(uav.uav_motor_vector_field(mp, x, F)),
+                               np.asarray(uav.uav_vector_field(p, x, lam @ F)), atol=1e-14)
+
+
+def test_double_integrator_prediction_matches_core_predictor():
+    """The two-window-sum X_p2 of each axis (whole and fractional ĥ) equals the core's
+    matrix-exponential predictor on A = [[0,1],[0,0]], B = [0,1]ᵀ fed with the same inputs."""
+    from fpjax.delay import delay_line, split_delay
+
+    dt, cap = 0.05, 40
+    ws = jnp.asarray(np.random.default_rng(3).normal(size=80))
+    A = jnp.array([[0.0, 1.0], [0.0, 0.0]])
+    B = jnp.array([[0.0], [1.0]])
+    pr = predictor("standard", 2, 1, dt, cap)
+    line = delay_line(cap, 1)
+
+    @jax.jit
+    def both(h):
+        N, f = split_delay(h, dt)
+        c = pr.discretise(ModelParams(A, B, h), ObserverParams(jnp.asarray(1.0)), jnp.zeros(1),
+                          jnp.zeros(2))
+
+        def body(carry, k):
+            s, buf, S0, S1, x = carry
+            w_prev = jnp.where(k > 0, ws[k - 1], 0.0)
+            buf = line.push(buf, k - 1, w_prev[None])
+            w_old = line.tap(buf, k - 1, N)[0]
+            S0, S1 = uav.window_sums_update(S0, S1, w_prev, w_old, N)
+            Xq, Xv = uav.double_integrator_prediction(x[0], x[1], S0, S1, w_old, h, N, f, dt)
+            s, (X, _, _) = pr.step(c, s, (k, x, w_prev[None]))
+            x = x + dt * jnp.array([x[1], 0.1])
+            return (s, buf, S0, S1, x), (jnp.stack([Xq, Xv]), X)
+
+        z = jnp.zeros(())
+        carry = (pr.init(c, jnp.zeros(2), jnp.zeros(1)), line.init(jnp.zeros(1)), z, z,
+                 jnp.array([0.3, -0.2]))
+        return jax.lax.scan(body, carry, jnp.arange(len(ws), dtype=jnp.int32))[1]
+
+    for h in (0.5, 0.735):
+        mine, core = both(jnp.asarray(h))
+        np.testing.assert_allclose(np.asarray(mine), np.asarray(core), rtol=0, atol=1e-13)
+    assert both._cache_size() == 1
+
+
+def test_rk4_uav_plant_converges_at_fourth_order():
+    """Open-loop UAV with tumbling inputs (gyroscopic terms active), fractional delay: the
+    error against a 16-sub-step reference falls ~16× per halving of the sub-step."""
+    dt, h, steps = 0.05, 0.33, 60
+    t = dt * np.arange(steps)
+    us = jnp.asarray(np.stack([9.81 + np.sin(2 * t), 6 * np.sin(3 * t), 6 * np.cos(2.5 * t),
+                               5 * np.sin(4 * t + 1)], axis=1))
+    p = uav.uav_params().plant._replace(h=jnp.asarray(h))
+
+    def final(sub):
+        plant = rk4_plant(uav.uav_vector_field, 12, 4, dt, sub, 16)
+        c = plant.discretise(p)
+        s, _ = jax.lax.scan(lambda s, ku: (plant.step(c, s, ku)[0], None), plant.init(p),
+                            (jnp.arange(steps, dtype=jnp.int32), us))
+        return np.asarray(s.x)
+
+    ref = final(16)
+    errs = [np.max(np.abs(final(s) - ref)) for s in (1, 2, 4)]
+    assert np.min(np.abs(ref[9:])) > 0.2  # it really rotates about every axis
+    for a, b in zip(errs, errs[1:]):
+        assert 12.0 < a / b < 20.0, errs
+    assert errs[-1] < 1e-8
+
+
+def test_hover_holds_exactly_and_disturbance_is_recovered():
+    """Zero reference motion, zero disturbance, exact model: z = 10 to round-off. With the
+    constant disturbances on, the r = 2 predictor recovers them and the UAV settles at hover."""
+    fn = sim_fn("proposed", 30.0, record_every=10)
+    still = dict(plant__reference__x_amp=0.0, plant__reference__y_amp=0.0)
+    res = fn(uav.uav_params(plant__disturbance__scale=0.0, **still))
+    x = np.asarray(res.trace.x)
+    assert np.max(np.abs(x[:, 2] - 10.0)) < 1e-12
+    assert np.max(np.abs(np.delete(x, 2, axis=1))) < 1e-12
+    res = fn(uav.uav_params(**still))
+    assert not bool(res.metrics.diverged)
+    np.testing.assert_allclose(np.asarray(res.trace.dhat[-1]), [-0.3] * 3 + [-0.2] * 3,
+                               atol=1e-6)
+    np.testing.assert_allclose(np.asarray(res.final.plant.x[:3]), [0.0, 0.0, 10.0], atol=1e-3)
+    assert fn._cache_size() == 1
+
+
+def test_proposed_tracks_figure_eight_far_better_than_baseline():
+    """Fig. 6: the proposed controller (references at t+h, r = 2) against [7] (current
+    references, r = 0). Prop. 1 shows in [7]: it tracks the *delayed* reference."""
+    p = uav.uav_params()
+    mp = sim_fn("proposed", 60.0)(p).metrics
+    mb = sim_fn("sanz2017", 60.0)(p).metrics
+    rp, rb = np.asarray(mp.rms_e_tail), np.asarray(mb.rms_e_tail)
+    assert not bool(mp.diverged) and not bool(mb.diverged)
+    assert np.all(rp[:2] < 0.1 * rb[:2]), (rp, rb)
+    assert rb[0] > 0.5 and rb[1] > 0.25  # the baseline lags by about h
+    assert np.all(np.asarray(mb.rms_e1_tail)[:2] < 0.1 * rb[:2])
+
+
+def test_batch_of_1000_delays_is_one_program():
+    """10^3 scenarios with different true (and model) delays: one compiled program, results
+    differ per scenario, no recompilation for a second set of delays."""
+    loop = uav.uav_loop("proposed", dt=DT, capacity=CAP)
+    fn = uav.uav_batch_simulator(loop, 2.0)
+    hs = np.linspace(0.0, 1.5, 1000)
+    batch = uav.make_batch({**uav.DEFAULTS, "plant.h": hs})
+    m1, _, _ = fn(batch)
+    m2, _, _ = fn(uav.make_batch({**uav.DEFAULTS, "plant.h": hs[::-1] * 0.9}))
+    assert fn._cache_size() == 1
+    iae = np.asarray(m1.iae)
+    assert iae.shape == (1000, 3) and np.all(np.isfinite(iae))
+    assert len(np.unique(np.round(iae[:, 0], 12))) > 900
+    np.testing.assert_allclose(np.asarray(m2.iae)[::-1][500], np.asarray(
+        fn(uav.make_batch({**uav.DEFAULTS, "plant.h": np.full(1000, hs[500] * 0.9)}))[0].iae)[0],
+        rtol=1e-12)
+
+
+def test_cli_experiment_writes_contract(tmp_path):
+    """fpjax-sim experiment=paper_uav (short horizon) writes metrics.json with per-axis lists,
+    trajectory.npz with a leading run axis, and the Fig. 6 figures; bad input fails early."""
+    from hydra import compose, initialize_config_dir
+
+    from fpjax.cli.paths import config_dir
+    from fpjax.cli.uav import run_uav_experiment
+
+    with initialize_config_dir(config_dir=config_dir(), version_base=None):
+        cfg = compose("sim", overrides=["experiment=paper_uav", "T=3", "variants=null"])
+        bad = compose("sim", overrides=["experiment=paper_uav", "plant.h=2.5"])
+        bad2 = compose("sim", overrides=["experiment=paper_uav", "compare=[proposed,du]"])
+    entries = run_uav_experiment(cfg, tmp_path, log=lambda *a, **k: None)
+    assert [e["controller"] for e in entries] == ["proposed", "sanz2017"]
+    meta = json.loads((tmp_path / "metrics.json").read_text())
+    assert meta["output_names"] == ["x", "y", "z"]
+    assert len(meta["runs"][0]["metrics"]["rms_e_tail"]) == 3
+    tr = np.load(tmp_path / "trajectory.npz")
+    assert tr["x"].shape == (2, len(tr["t"]), 12) and tr["x_r"].shape[2] == 3
+    assert list(tr["labels"]) == ["proposed", "sanz2017"]
+    for f in ("uav_path.png", "uav_tracking.png", "summary.md"):
+        assert (tmp_path / f).exists()
+    with pytest.raises(FpjaxInputError, match="h_max"):
+        run_uav_experiment(bad, tmp_path / "bad")
+    with pytest.raises(FpjaxInputError, match="sanz2017"):
+        run_uav_experiment(bad2, tmp_path / "bad2")
+
+
+def test_kind_follows_swept_delay_and_rejects_unknown_knobs():
+    from hydra import compose, initialize_config_dir
+
+    from fpjax.cli.paths import config_dir
+    from fpjax.cli.uav import UAV
+
+    with initialize_config_dir(config_dir=config_dir(), version_base=None):
+        cfg = compose("sim", overrides=["plant=uav", "controller=proposed", "dt=0.01"])
+        fixed = compose("sim", overrides=["plant=uav", "controller=proposed", "controller.h=0.8"])
+    vals = UAV.complete(UAV.values(cfg))
+    assert "controller.h" not in vals  # ĥ = ${plant.h}: follows h per scenario
+    assert math.isclose(vals["plant.reference.x_omega"], 0.1 * math.pi)
+    params = jax.vmap(lambda c: UAV.make_params(c))(
+        {k: jnp.full((3,), v) for k, v in {**vals, "plant.h": 0.0}.items()}
+        | {"plant.h": jnp.array([0.2, 0.5, 1.0])})
+    np.testing.assert_allclose(np.asarray(params.h_model), [0.2, 0.5, 1.0])
+    assert UAV.values(fixed)["controller.h"] == 0.8
+    with pytest.raises(KeyError, match="plant.nope"):
+        UAV.complete({"plant.nope": 1.0})
