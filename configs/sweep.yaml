@@ -20,14 +20,17 @@ sim:
 
 sweep:
   name: custom       # names the output directory
-  # Axes: nested by setting path, one spec each. Grids combine as a product:
-  #   values: [v1, v2, ...] | linspace: [lo, hi, n] | logspace: [lo, hi, n]  (geometric, lo, hi > 0)
+  # Axes: nested by setting path, one spec each, as a list [kind, args...] (or {kind: [args]}).
+  # Grids combine as a product:
+  #   [values, v1, v2, ...] | [linspace, lo, hi, n] | [logspace, lo, hi, n]  (geometric, lo, hi > 0)
   # Monte-Carlo (sweep.samples draws per grid point, keyed by (seed, draw index, axis name)):
-  #   uniform: [lo, hi] | normal: [mean, std] | truncnormal: [mean, std, lo, hi] | loguniform: [lo, hi]
+  #   [uniform, lo, hi] | [normal, mean, std] | [truncnormal, mean, std, lo, hi] | [loguniform, lo, hi]
   # Leaves: any scenario knob (plant.h, controller.h, plant.da_rel, plant.db_rel, disturbance.d,
   # controller.kp/ki/lam/p0, reference.amp/omega/phase, reference.levels.<i>, plant.delay.amp,
-  # plant.delay.jitter, ...) and controller.h_ratio (ĥ = ratio · h). Example:
-  #   axes: {plant: {h: {linspace: [0.2, 2.0, 10]}}, controller: {h_ratio: {linspace: [0.5, 1.5, 11]}}}
+  # plant.delay.jitter, ...) and controller.h_ratio (ĥ = ratio · h). On the command line:
+  #   'sweep.axes={plant: {h: [linspace, 0.2, 2.0, 10]}, controller: {h_ratio: [values, 0.8, 1.2]}}'
+  #   sweep.axes.plant.h=[linspace,0.5,1.0,6]        (replace one axis of a study)
+  #   +sweep.axes.controller.kp=[logspace,1e-4,1e-2,5]  (add one)
   axes: null         # null: no axis (one scenario); set sweep.axes={...} or +sweep.axes.<path>.<spec>=...
   samples: 0         # Monte-Carlo draws per grid point (>= 1 when an axis is a distribution)
   seed: 0
@@ -50,15 +53,10 @@ report:
 # command resumes it; choose another with hydra.run.dir=... (hydra.sweep.dir=... for -m).
 hydra:
   run:
-    dir: outputs/sweep/${sweep.name}/${hydra.job.override_dirname}
+    dir: outputs/sweep/${sweep.name}/${fpjax_dirname:${hydra.overrides.task}}
   sweep:
     dir: multirun/sweep/${sweep.name}
-    subdir: ${hydra.job.override_dirname}
+    subdir: ${fpjax_dirname:${hydra.overrides.task}}
   output_subdir: null   # the sweep writes its own config.yaml; nothing else lands in the directory
   job:
     chdir: false
-    config:
-      override_dirname:
-        exclude_keys: [sweep.chunk, sweep.progress, report.enabled, report.format,
-                       report.metric, report.trajectories, report.worst, report.record_every,
-                       report.overlay, report.marks, report.log_color]

@@ -72,13 +72,21 @@ class Axis(NamedTuple):
 
 
 def _flatten_specs(tree: Mapping, prefix: str = ""):
-    """Yield ``(dotted name, spec dict)`` for every spec node of a nested mapping."""
+    """Yield ``(dotted name, spec dict)`` for every spec node of a nested mapping. A spec is a
+    mapping ``{kind: args}`` or a list ``[kind, *args]`` (the list form can be replaced from
+    the command line: ``sweep.axes.plant.h=[values,0.5,1.0]``)."""
     for key, node in tree.items():
         name = f"{prefix}{key}"
+        if isinstance(node, (list, tuple)) and node and isinstance(node[0], str):
+            if node[0] not in SPEC_KINDS:
+                raise FpjaxInputError(f"sweep axis {name}: unknown spec kind {node[0]!r}; use one "
+                                      f"of {list(SPEC_KINDS)}")
+            yield name, {node[0]: list(node[1:])}
+            continue
         if not isinstance(node, Mapping):
             raise FpjaxInputError(
-                f"sweep axis {name}: expected a spec such as {{linspace: [lo, hi, n]}} or "
-                f"{{uniform: [lo, hi]}}, got {node!r}")
+                f"sweep axis {name}: expected a spec such as [linspace, lo, hi, n], "
+                f"{{linspace: [lo, hi, n]}} or [uniform, lo, hi], got {node!r}")
         kinds = [k for k in node if k in SPEC_KINDS]
         if kinds:
             yield name, node

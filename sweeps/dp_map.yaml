@@ -15,9 +15,9 @@ sweep:
   name: dp_map
   axes:
     controller:
-      p0: {values: [0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 15.0, 20.0]}
+      p0: [values, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 15.0, 20.0]
     plant:
-      db_rel: {linspace: [-0.6, 0.6, 25]}
+      db_rel: [linspace, -0.6, 0.6, 25]
 report:
   metric: rms_e_tail
   overlay: small_gain

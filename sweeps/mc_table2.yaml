@@ -22,11 +22,11 @@ sweep:
   chunk: 500
   axes:
     plant:
-      da_rel: {uniform: [-0.3, 0.3]}
-      db_rel: {uniform: [-0.3, 0.3]}
-      h: {uniform: [0.5, 1.5]}
+      da_rel: [uniform, -0.3, 0.3]
+      db_rel: [uniform, -0.3, 0.3]
+      h: [uniform, 0.5, 1.5]
     disturbance:
-      d: {uniform: [0.0, 10.0]}
+      d: [uniform, 0.0, 10.0]
 report:
   metric: rms_e_tail
   trajectories: 64

@@ -17,9 +17,9 @@ sweep:
   name: mismatch
   axes:
     controller:
-      h_ratio: {linspace: [0.5, 1.5, 21]}
+      h_ratio: [linspace, 0.5, 1.5, 21]
     plant:
-      h: {linspace: [0.2, 2.0, 19]}
+      h: [linspace, 0.2, 2.0, 19]
   notes: >-
     Each panel: one controller; x = ĥ/h, y = h. Grey cells with a red × diverged within T.
     The last panel overlays every controller's stability boundary, and the table below it gives,

@@ -13,9 +13,9 @@ sweep:
   name: pi_map
   axes:
     plant:
-      h: {linspace: [0.05, 2.0, 40]}
+      h: [linspace, 0.05, 2.0, 40]
     controller:
-      kp: {logspace: [3.0e-4, 3.0e-2, 25]}
+      kp: [logspace, 3.0e-4, 3.0e-2, 25]
 report:
   metric: rms_e_tail
   overlay: delay_margin

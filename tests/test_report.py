@@ -50,14 +50,15 @@ def test_delay_margin_sweep_agrees_with_analysis(tmp_path):
     """fpjax-sweep on the pi scheme (P only, exact model, no disturbance): stable below the
     analytic delay margin, divergent above it; the report overlays the same curve."""
     kp = 5e-3
-    h_star = report.pi_delay_margin([kp], 0.0, A, B)[0]
+    h_star = float(report.pi_delay_margin([kp], 0.0, A, B)[0])
     hs = [round(0.8 * h_star, 3), round(1.2 * h_star, 3)]
     out = tmp_path / "pi"
     _sweep(tmp_path, "study=pi_map", "plant=dcmotor_nominal", "disturbance=none", "T=60",
            "dt=0.005", "controller.ki=0.0", "reference.levels=[100.0]", "reference.amp=0.0",
            "sim.bound=1000.0",
-           f"sweep.axes={{plant: {{h: {{values: {hs}}}}}, controller: {{kp: {{values: [{kp}, "
-           f"{2 * kp}]}}}}}}", "report.trajectories=4", f"hydra.run.dir={out}")
+           f"sweep.axes.plant.h=[values,{hs[0]},{hs[1]}]",
+           f"sweep.axes.controller.kp=[values,{kp},{2 * kp}]", "report.trajectories=4",
+           f"hydra.run.dir={out}")
     t = sw.read_table(out)
     div = dict(zip(zip(t["plant.h"], t["controller.kp"]), t["diverged"]))
     assert not div[(hs[0], kp)] and div[(hs[1], kp)]
@@ -69,11 +70,13 @@ def test_delay_margin_sweep_agrees_with_analysis(tmp_path):
 
 def test_multirun_report_side_by_side(tmp_path):
     _sweep(tmp_path, "controller=lechappe,fsa", "T=3", "dt=0.01",
-           "sweep.axes={controller: {h_ratio: {values: [0.5, 1.0, 1.5]}}, "
+           "sweep.axes={controller: {h_ratio: [values, 0.5, 1.0, 1.5]}, "
            "plant: {h: {values: [0.5, 1.0]}}}", "report.trajectories=0",
            f"hydra.sweep.dir={tmp_path / 'mr'}", multirun=True)
     jobs = report.find_jobs(tmp_path / "mr")
-    assert len(jobs) == 2 and {j.name for j in jobs} == {"controller=lechappe", "controller=fsa"}
+    assert len(jobs) == 2
+    assert ["controller=lechappe" in j.name for j in jobs] == [True, False]  # job order kept
+    assert "controller=fsa" in jobs[1].name
     proc = subprocess.run([sys.executable, "-m", "fpjax.cli.report", str(tmp_path / "mr")],
                           env=ENV, capture_output=True, text=True, timeout=200)
     assert proc.returncode == 0, proc.stderr[-3000:]

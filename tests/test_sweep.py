@@ -32,7 +32,7 @@ def axes(tree):
 
 
 def test_grid_specs_values():
-    a = axes({"plant": {"h": {"linspace": [0.2, 2.0, 10]}},
+    a = axes({"plant": {"h": ["linspace", 0.2, 2.0, 10]},
               "controller": {"kp": {"logspace": [1e-4, 1e-2, 3]}},
               "disturbance.d": {"values": [0, 5]}})
     assert [x.name for x in a] == ["plant.h", "controller.kp", "disturbance.d"]
@@ -56,6 +56,8 @@ def test_grid_specs_values():
     ({"plant": {"h": {"uniform": [0.5, 1.0], "values": [1.0]}}}, ["exactly one"]),
     ({"plant": {"h": {"values": ["x"]}}}, ["numbers"]),
     ({"plant": {"h": 1.0}}, ["expected a spec"]),
+    ({"plant": {"h": ["lin", 0.2, 1.0, 3]}}, ["unknown spec kind"]),
+    ({"plant": {"h": ["values"]}}, ["empty"]),
     ({"controller": {"h": {"values": [1.0]}, "h_ratio": {"values": [1.0]}}}, ["both set"]),
 ])
 def test_bad_specs_name_the_axis(tree, words):
@@ -230,8 +232,8 @@ def test_ready_studies_plan(study, n):
 def test_delay_profile_axis_switches_varying_delay_on():
     from fpjax.cli.sweep import plan
 
-    cfg = _compose("mismatch", ["+sweep.axes.plant.delay.jitter.values=[0.0,0.05]",
-                                "sweep.axes.plant.h.linspace=[0.5,1.0,2]", "h_max=3.5"])
+    cfg = _compose("mismatch", ["+sweep.axes.plant.delay.jitter=[values,0.0,0.05]",
+                                "sweep.axes.plant.h=[linspace,0.5,1.0,2]", "h_max=3.5"])
     p = plan(cfg)
     assert cfg.plant.delay.varying
     assert p["design"].n == 21 * 2 * 2

@@ -36,6 +36,31 @@ from fpjax.validate import FpjaxInputError
 
 # Settings that do not change a sweep's rows (left out of its fingerprint).
 NON_RESULT_KEYS = ("chunk", "progress")
+# Overrides left out of the output directory's name (they do not change the rows).
+DIRNAME_EXCLUDE = ("sweep.chunk", "sweep.progress")
+
+
+def dirname(overrides) -> str:
+    """Output sub-directory named by the command-line overrides (sorted, ``k=v,k=v``); a long
+    value (an inline axes mapping, say) becomes a short hash, so the name stays readable and a
+    rerun of the same command finds the same directory. Report options are left out."""
+    import hashlib
+
+    parts = []
+    for o in sorted(str(x) for x in (overrides or [])):
+        key, _, val = o.partition("=")
+        k = key.lstrip("+~")
+        if k in DIRNAME_EXCLUDE or k.startswith("report.") or k.startswith("hydra."):
+            continue
+        val = val.replace("/", "_").replace(" ", "")
+        if len(val) > 32:
+            val = "h" + hashlib.sha1(val.encode()).hexdigest()[:8]
+        parts.append(f"{k}={val}")
+    return ",".join(parts) or "default"
+
+
+if not OmegaConf.has_resolver("fpjax_dirname"):
+    OmegaConf.register_new_resolver("fpjax_dirname", lambda ov: dirname(ov))
 
 
 def _log(msg: str) -> None:
@@ -112,6 +137,8 @@ def plan(cfg: DictConfig) -> dict:
     resolved = to_plain(cfg)
     ident = {k: v for k, v in resolved.items() if k not in ("report", "hydra")}
     ident["sweep"] = {k: v for k, v in ident["sweep"].items() if k not in NON_RESULT_KEYS}
+    # the axes as parsed: [linspace, 0, 1, 3] and {linspace: [0, 1, 3]} are the same sweep
+    ident["sweep"]["axes"] = [[a.name, a.kind, list(a.args)] for a in axes]
     return {"kind": kind, "scheme": scheme, "design": dsg, "columns": cols, "T": T, "dt": dt,
             "dtype": dtype, "chunk": chunk, "resolved": resolved,
             "fingerprint": sw.fingerprint(ident)}
