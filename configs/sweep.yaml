@@ -58,5 +58,8 @@ hydra:
     dir: multirun/sweep/${sweep.name}
     subdir: ${fpjax_dirname:${hydra.overrides.task}}
   output_subdir: null   # the sweep writes its own config.yaml; nothing else lands in the directory
+  callbacks:
+    report:               # after -m: one side-by-side report of every job in hydra.sweep.dir
+      _target_: fpjax.cli.sweep.MultirunReport
   job:
     chdir: false

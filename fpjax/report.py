@@ -310,7 +310,9 @@ def _overlay(ax, job: Job, ga, vals, overlay, notes):
         seed_bound = small_gain_bound([10.0], r, h, rule)[0]
         notes.append(f"{job.label}: small-gain bound at p0 = 10 is |Δb/b| < {seed_bound:.3g} "
                      f"(max|G| = {1 / seed_bound:.3g}, r = {r}, ĥ = {h:g} s); the seed's "
-                     f"Δb/b = 0.2 is {'inside' if 0.2 < seed_bound else 'outside'} it.")
+                     f"Δb/b = 0.2 is {'inside' if 0.2 < seed_bound else 'outside'} it. (The "
+                     "bound is sufficient for the observer's inner loop alone; the outer PI "
+                     "loop and Δa can shrink the stable region further.)")
     if overlay == "delay_margin" and "plant.h" in names and (
             "controller.kp" in names or "controller.lam" in names):
         a = float(_get(job.cfg, "plant.a")) * (1 + float(_get(job.cfg, "plant.da_rel", 0)))

@@ -96,13 +96,26 @@ def test_multirun_report_side_by_side(tmp_path):
     assert bad.returncode == 2 and "no finished sweep" in bad.stderr
 
 
-def test_monte_carlo_report(tmp_path):
+def test_monte_carlo_report_with_time_varying_delay(tmp_path):
+    """Table II Monte-Carlo plus a periodic (amp 0.1 s, period 2 s) and jittered (±0.05 s) true
+    delay: the recorded h(t) stays in its band, differs between draws, and the report has its
+    CDFs, e(t) bands and worst cases."""
     out = tmp_path / "mc"
     _sweep(tmp_path, "study=mc_table2", "sweep.samples=48", "T=4", "dt=0.01", "sweep.chunk=16",
-           "report.trajectories=12", "report.worst=3", "controller=proposed",
+           "report.trajectories=12", "report.worst=3", "controller=proposed", "h_max=1.7",
+           "+sweep.axes.plant.delay.jitter=[values,0.05]",
+           "+sweep.axes.plant.delay.amp=[values,0.1]", "plant.delay.period=2.0",
            f"hydra.run.dir={out}")
     t = sw.read_table(out)
-    assert len(t["scenario"]) == 48
+    assert len(t["scenario"]) == 48 and np.unique(t["plant.delay.seed"]).size == 48
+    with np.load(out / "traj.npz") as z:
+        h = z["h"]
+        h0 = t["plant.h"][z["idx"]][:, None]
+        tt = z["t"][None, :]
+        periodic = h0 + 0.1 * np.sin(2 * np.pi * tt / 2.0)
+        assert np.all(np.abs(h - periodic) <= 0.05 + 1e-9)
+        assert np.std(h - periodic) > 0.01  # the jitter is there
+        assert not np.allclose(h[0] - periodic[0], h[1] - periodic[1])  # its own stream
     with np.load(out / "traj.npz") as z:
         assert z["x"].shape[0] == 12 and z["worst"].sum() == 3
         assert set(sw.worst_indices(t, "rms_e_tail", 3)) <= set(z["idx"].tolist())

@@ -28,6 +28,7 @@ from pathlib import Path
 import hydra
 import numpy as np
 from hydra.core.hydra_config import HydraConfig
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from fpjax.cli.common import capacity, dtype_of, fail, plant_kind, to_plain, varying_delay
@@ -337,6 +338,45 @@ def _hydra_main(cfg: DictConfig) -> float:
         _remove_if_empty(out)
         fail(err)
     return float(summary["failure_rate"])
+
+
+class MultirunReport(Callback):
+    """Hydra callback: after a multirun, one side-by-side report of all its jobs in the
+    multirun's directory (what ``fpjax-report <dir>`` writes)."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
+        rep = config.get("report", None) or {}
+        if not rep.get("enabled", True):
+            return
+        from fpjax import report
+
+        root = Path(str(config.hydra.sweep.dir))
+        # only this multirun's jobs (the directory may hold jobs of earlier multiruns)
+        mine = [root / dirname(ov) for ov in _job_overrides(list(config.hydra.overrides.task))]
+        jobs = [d for d in mine if (d / "results.npz").exists()] or report.find_jobs(root)
+        if len(jobs) > 0:
+            path = report.build_report(jobs, root, fmt=str(rep.get("format", "md")))
+            _log(f"fpjax-sweep: {len(jobs)} job(s) side by side: {path}")
+
+
+def _job_overrides(task: list[str]) -> list[list[str]]:
+    """The per-job override lists of a basic multirun (the product of its sweep overrides)."""
+    import itertools
+
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        parsed = OverridesParser.create().parse_overrides(task)
+    except Exception:  # noqa: BLE001 - fall back to every job found
+        return []
+    fixed, swept = [], []
+    for o in parsed:
+        if o.is_sweep_override():
+            key = o.get_key_element()
+            swept.append([f"{key}={v}" for v in o.sweep_string_iterator()])
+        else:
+            fixed.append(o.input_line)
+    return [fixed + list(combo) for combo in itertools.product(*swept)] if swept else [fixed]
 
 
 def studies() -> list[str]:
