@@ -57,7 +57,7 @@ def test_delay_margin_sweep_agrees_with_analysis(tmp_path):
            "dt=0.005", "controller.ki=0.0", "reference.levels=[100.0]", "reference.amp=0.0",
            "sim.bound=1000.0",
            f"sweep.axes.plant.h=[values,{hs[0]},{hs[1]}]",
-           f"sweep.axes.controller.kp=[values,{kp},{2 * kp}]", "report.trajectories=4",
+           f"sweep.axes.controller.kp=[values,{kp},{2 * kp}]", "report.trajectories=0",
            f"hydra.run.dir={out}")
     t = sw.read_table(out)
     div = dict(zip(zip(t["plant.h"], t["controller.kp"]), t["diverged"]))
@@ -73,6 +73,10 @@ def test_multirun_report_side_by_side(tmp_path):
            "sweep.axes={controller: {h_ratio: [values, 0.5, 1.0, 1.5]}, "
            "plant: {h: {values: [0.5, 1.0]}}}", "report.trajectories=0",
            f"hydra.sweep.dir={tmp_path / 'mr'}", multirun=True)
+    # the multirun callback already wrote the side-by-side report; fpjax-report rewrites it
+    auto = (tmp_path / "mr" / "report.md").read_text()
+    assert "| fsa | 6 |" in auto and "| lechappe | 6 |" in auto
+    (tmp_path / "mr" / "report.md").unlink()
     jobs = report.find_jobs(tmp_path / "mr")
     assert len(jobs) == 2
     assert ["controller=lechappe" in j.name for j in jobs] == [True, False]  # job order kept
