@@ -622,6 +622,10 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str = "md", metric: st
     md += ["## Jobs", ""] + [f"- {j.label}: `{j.path}` (fingerprint "
                              f"{j.manifest['fingerprint']})" for j in jobs] + [""]
     text = "\n".join(md)
+    if not (out / "manifest.json").exists():  # a multirun's top: one summary of all jobs
+        (out / "summary.json").write_text(json.dumps(
+            {"jobs": [{"label": j.label, "path": str(j.path), **j.summary} for j in jobs]},
+            indent=2))
     if fmt == "html":
         path = out / "report.html"
         path.write_text(_to_html(text, name))
