@@ -27,6 +27,13 @@ from fpjax.types import expm_foh, expm_phi
 GAIN_RULES = ("binomial", "factorial")
 
 
+def mv(M, v):
+    """``M @ v`` as a broadcast multiply and a sum over the short axis. Under ``vmap`` a small
+    matrix-vector product otherwise becomes a batched ``dot``, which XLA CPU runs as a library
+    call of its own (one more pass over the batch per step, fused with nothing)."""
+    return jnp.sum(M * v[None, :], axis=-1)
+
+
 class ObserverParams(NamedTuple):
     p0: jnp.ndarray  # () observer pole (all r+1 poles at -p0)
 
@@ -95,7 +102,8 @@ def disturbance_predictor(n: int, m: int, r: int, dt: float, rule: str = "binomi
 
     def step(co: ObserverCoeffs, Z, inputs):
         k, x_prev, x, u_a, u_b = inputs
-        Zn = co.E @ Z + co.Gx0 @ x_prev + co.Gx1 @ (x - x_prev) + co.Gua @ u_a + co.Gub @ u_b
+        Zn = (mv(co.E, Z) + mv(co.Gx0, x_prev) + mv(co.Gx1, x - x_prev) + mv(co.Gua, u_a)
+              + mv(co.Gub, u_b))
         return jnp.where(k > 0, Zn, Z)
 
     def estimate(co: ObserverCoeffs, Z, x):

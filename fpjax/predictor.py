@@ -7,9 +7,11 @@ All share one exact building block, the predictor integral of a signal held over
 
 Cost O(1) amortised per step: the whole-step part follows the sliding recursion
 ``Σ_{k} = Γ v_{k-1} + e^{A dt} Σ_{k-1} - e^{A N̂ dt} Γ v_{k-1-N̂}``, which cancels a hidden pole
-at λ(A) and drifts like ``eps · e^{λ t}`` on unstable A; every ``resync_every`` steps (a static
-period shared by the batch, so under ``vmap`` it stays a real ``cond``) the sum is recomputed
-directly by Horner's rule from the ring buffer, bounding the drift to ``eps · e^{λ P dt}``.
+at λ(A) and drifts like ``eps · e^{λ t}`` on unstable A. So a second, fresh sum restarts every
+``resync_every`` steps (at least ``capacity``) and accumulates by Horner's rule with no
+subtraction; N̂ steps after its restart it equals the direct sum and replaces Σ, bounding the
+drift to ``eps · e^{λ P dt}``. This costs one multiply-add per step and no branch (a per-step
+``cond`` split the step's fusions and re-read the whole buffer at each re-sync).
 
 Kinds (``kind=``):
 - ``"none"``: no prediction, ``X = x``.
@@ -26,10 +28,9 @@ from __future__ import annotations
 from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
-from jax import lax
 
 from fpjax.delay import delay_line, split_delay
-from fpjax.observer import ObserverCoeffs, ObserverParams, disturbance_predictor
+from fpjax.observer import ObserverCoeffs, ObserverParams, disturbance_predictor, mv
 from fpjax.types import expm_phi
 
 KINDS = ("none", "standard", "lechappe", "sanz", "du")
@@ -60,6 +61,7 @@ class PredictorCoeffs(NamedTuple):
 class PredictorState(NamedTuple):
     buf: jnp.ndarray  # rows [u (m), v (n), P (n)]
     S: jnp.ndarray
+    R: jnp.ndarray  # fresh Horner sum since the last restart (the re-sync, see module doc)
     Z: jnp.ndarray
     x_prev: jnp.ndarray
     dhat: jnp.ndarray
@@ -83,7 +85,8 @@ def predictor(kind: str, n: int, m: int, dt: float, capacity: int, *, r: int = 2
         raise ValueError(f"unknown predictor kind {kind!r}; choose one of {KINDS}")
     uses_obs = kind in ("sanz", "du")
     corrected = kind in ("lechappe", "du")
-    period = int(resync_every or capacity)
+    # the fresh sum must reach N̂ <= capacity - 2 samples before it restarts
+    period = max(int(resync_every or capacity), capacity)
     width = m + 2 * n
     line = delay_line(capacity, width)
     obs = disturbance_predictor(n, m, r, dt, gain_rule) if uses_obs else None
@@ -103,33 +106,28 @@ def predictor(kind: str, n: int, m: int, dt: float, capacity: int, *, r: int = 2
     def init(c: PredictorCoeffs, x0, u_hist) -> PredictorState:
         zeros = jnp.zeros_like(x0)
         if kind == "none":  # no memory at all
-            return PredictorState(jnp.zeros((0, width), x0.dtype), zeros, zeros[:0], x0, zeros,
-                                  zeros)
+            return PredictorState(jnp.zeros((0, width), x0.dtype), zeros, zeros, zeros[:0], x0,
+                                  zeros, zeros)
         row = jnp.concatenate([u_hist, c.B @ u_hist, c.P0])
         Z = obs.init(c.obs, x0) if uses_obs else jnp.zeros((0,), x0.dtype)
-        return PredictorState(line.init(row), c.S0, Z, x0, zeros, c.P0)
-
-    def direct_sum(c: PredictorCoeffs, buf, k_last):
-        """Σ_{j=1..N̂} W_j v_{k-j} by Horner over the buffer (k_last = k - 1 is the newest)."""
-
-        def body(i, acc):
-            j = capacity - 1 - i  # j = capacity-1 .. 1 (lag j-1 from k_last)
-            v = line.tap(buf, k_last, j - 1)[m:m + n]
-            return jnp.where(j <= c.N, c.Phi @ acc + c.Gam @ v, acc)
-
-        return lax.fori_loop(0, capacity - 1, body, jnp.zeros((n,), buf.dtype))
+        return PredictorState(line.init(row), c.S0, zeros, Z, x0, zeros, c.P0)
 
     def step(c: PredictorCoeffs, s: PredictorState, inputs):
         k, x, u_prev = inputs
         if kind == "none":
             return s, (x, x, jnp.zeros_like(x))
-        v_prev = c.B @ u_prev + s.dhat
+        v_prev = mv(c.B, u_prev) + s.dhat
         buf = line.push(s.buf, k - 1, jnp.concatenate([u_prev, v_prev, s.P_prev]))
         row_N = line.tap(buf, k - 1, c.N)  # the row of step k-1-N̂
         v_N = row_N[m:m + n]
-        S = c.Gam @ v_prev + c.Phi @ s.S - c.Wend @ v_N
-        S = lax.cond(jnp.mod(k, period) == 0, lambda: direct_sum(c, buf, k - 1), lambda: S)
-        P = c.eAh @ x + S + c.F @ v_N
+        S = mv(c.Gam, v_prev) + mv(c.Phi, s.S) - mv(c.Wend, v_N)
+        # Re-sync without a branch: R restarts (empty sum) every `period` steps and adds one
+        # sample per step by Horner's rule, Σ_{j=1..k-k0} W_j v_{k-j}; once it spans the N̂
+        # samples of the window it *is* the direct sum, and replaces the drifting S.
+        phase = jnp.mod(k, period)
+        R = jnp.where(phase == 0, jnp.zeros_like(s.R), mv(c.Gam, v_prev) + mv(c.Phi, s.R))
+        S = jnp.where(phase == c.N, R, S)
+        P = mv(c.eAh, x) + S + mv(c.F, v_N)
         if uses_obs:
             u_a = line.tap(buf, k - 1, c.N + 1)[:m]
             Z = obs.step(c.obs, s.Z, (k, s.x_prev, x, u_a, row_N[:m]))
@@ -142,6 +140,6 @@ def predictor(kind: str, n: int, m: int, dt: float, capacity: int, *, r: int = 2
             X = P + x - P_back
         else:
             X = P
-        return PredictorState(buf, S, Z, x, dhat, P), (X, P, dhat)
+        return PredictorState(buf, S, R, Z, x, dhat, P), (X, P, dhat)
 
     return Predictor(kind, discretise, init, step)
