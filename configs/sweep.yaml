@@ -34,7 +34,9 @@ sweep:
   axes: null         # null: no axis (one scenario); set sweep.axes={...} or +sweep.axes.<path>.<spec>=...
   samples: 0         # Monte-Carlo draws per grid point (>= 1 when an axis is a distribution)
   seed: 0
-  chunk: 256         # scenarios per vmapped call (memory / cache size; does not change results)
+  chunk: auto        # scenarios per vmapped call, or auto: sized so one chunk's loop states fill
+                     # about chunk_mb (cache-sized batches run fastest); never changes results
+  chunk_mb: 64
   progress: true
   notes: null        # text put at the top of the report
 

@@ -132,9 +132,16 @@ def plan(cfg: DictConfig) -> dict:
         raise FpjaxInputError(f"report.metric={metric} is not a metric; choose one of "
                               f"{list(dict.fromkeys(_METRICS + tuple(metric_cols)))}")
     T = float(cfg.T)
-    chunk = int(cfg.sweep.get("chunk", 256))
+    chunk = cfg.sweep.get("chunk", "auto")
+    if str(chunk) == "auto":
+        chunk = auto_chunk(kind, cfg, scheme, cols, dtype, float(cfg.sweep.get("chunk_mb", 32)))
+    try:
+        chunk = int(chunk)
+    except (TypeError, ValueError):
+        chunk = 0
     if chunk < 1:
-        raise FpjaxInputError(f"sweep.chunk={chunk} must be >= 1")
+        raise FpjaxInputError(f"sweep.chunk={cfg.sweep.get('chunk')} must be an integer >= 1 "
+                              "or auto")
     resolved = to_plain(cfg)
     ident = {k: v for k, v in resolved.items() if k not in ("report", "hydra")}
     ident["sweep"] = {k: v for k, v in ident["sweep"].items() if k not in NON_RESULT_KEYS}
@@ -143,6 +150,27 @@ def plan(cfg: DictConfig) -> dict:
     return {"kind": kind, "scheme": scheme, "design": dsg, "columns": cols, "T": T, "dt": dt,
             "dtype": dtype, "chunk": chunk, "resolved": resolved,
             "fingerprint": sw.fingerprint(ident)}
+
+
+def auto_chunk(kind, cfg, scheme, cols, dtype, budget_mb: float) -> int:
+    """Scenarios per chunk such that the loop states of one chunk (ring buffers mostly) fill
+    about ``budget_mb`` (cache-sized batches run faster than huge ones; methods in
+    shared/reference/style.md). Sized from the abstract state of one scenario (no compile);
+    between 32 and 2048, and 256 if the state cannot be sized."""
+    import jax
+
+    try:
+        system = kind.system(cfg, scheme)
+        one = {k: v[0] for k, v in cols.items()}
+        shapes = jax.eval_shape(lambda c: system.init(system.discretise(
+            kind.make_params(c, dtype))), one)
+        per = sum(int(np.prod(x.shape)) * x.dtype.itemsize
+                  for x in jax.tree_util.tree_leaves(shapes))
+    except Exception:  # noqa: BLE001 - a kind without discretise/init: a safe default
+        return 256
+    # the scan holds the state about three times (carry in, carry out, temporaries)
+    n = int(budget_mb * 2 ** 20 / max(3 * per, 1))
+    return int(min(2048, max(32, 1 << max(n, 1).bit_length() - 1)))
 
 
 def _metric_table(kind, out: dict) -> dict:
