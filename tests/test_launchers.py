@@ -1,0 +1,82 @@
+"""Sweeps beyond one process run on Hydra's own launchers (joblib, submitit), with one JAX
+process per job and per-job memory settings; ``fpjax-report`` aggregates a multirun."""
+import json
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+
+import fpjax.cli.sweep  # noqa: F401  (registers the resolvers the sweep config uses)
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+CONTROLLERS = ("lechappe", "du", "proposed")
+
+
+def _hydra_cfg(launcher):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
+        cfg = compose("sweep", overrides=[f"hydra/launcher={launcher}"],
+                      return_hydra_config=True)
+    GlobalHydra.instance().clear()
+    return cfg.hydra
+
+
+@pytest.mark.parametrize("launcher,target", [
+    ("fpjax_joblib", "JoblibLauncher"), ("fpjax_submitit_local", "LocalLauncher"),
+    ("fpjax_slurm", "SlurmLauncher")])
+def test_launcher_configs_extend_the_plugins_and_set_per_job_memory(launcher, target):
+    h = _hydra_cfg(launcher)
+    assert h.launcher._target_.endswith(target)
+    env = h.job.env_set
+    assert env.XLA_PYTHON_CLIENT_PREALLOCATE == "false"
+    assert 0 < float(env.XLA_PYTHON_CLIENT_MEM_FRACTION) <= 1
+    if launcher == "fpjax_joblib":
+        assert h.launcher.backend == "loky"  # fork+exec workers: fresh interpreters
+        assert h.launcher.prefer == "processes"
+    else:
+        assert h.launcher.tasks_per_node == 1  # one JAX process per job
+    if launcher == "fpjax_slurm":
+        assert any("XLA_PYTHON_CLIENT_PREALLOCATE=false" in s for s in h.launcher.setup)
+
+
+def test_submitit_local_multirun_of_three_controllers_aggregated(tmp_path):
+    sweep_dir = tmp_path / "mr"
+    cmd = [sys.executable, "-m", "fpjax.cli.sweep", "-m", "hydra/launcher=fpjax_submitit_local",
+           "T=2", "dt=0.01", "h_max=1.5", "sweep.axes={plant: {h: {values: [0.5, 1.0]}}}",
+           "controller.r=1", "controller.p0=1", "report.enabled=false",
+           "report.trajectories=0", "sweep.progress=false", f"hydra.sweep.dir={sweep_dir}",
+           "controller=" + ",".join(CONTROLLERS)]
+    proc = subprocess.run(cmd, env=ENV, capture_output=True, text=True, cwd=tmp_path,
+                          timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    jobs = sorted(p for p in sweep_dir.iterdir() if (p / "results.csv").exists())
+    assert len(jobs) == 3
+    seen = set()
+    for j in jobs:
+        summ = json.loads((j / "summary.json").read_text())
+        assert "controller=" in j.name
+        seen.add(j.name.split("controller=")[1].split(",")[0])
+        assert summ  # every job wrote its own table and summary
+    assert seen == set(CONTROLLERS)
+    # each job ran as its own submitit process, with the per-job environment requested
+    results = list((sweep_dir / ".submitit").glob("*/*_result.pkl"))
+    assert len(results) == 3
+    for r in results:
+        status, ret = pickle.loads(r.read_bytes())
+        assert status == "success"
+        assert ret.hydra_cfg.hydra.job.env_set.XLA_PYTHON_CLIENT_PREALLOCATE == "false"
+    # one report over every job
+    out = tmp_path / "report"
+    rep = subprocess.run([sys.executable, "-m", "fpjax.cli.report", str(sweep_dir), "--out",
+                          str(out)], env=ENV, capture_output=True, text=True, timeout=200)
+    assert rep.returncode == 0, rep.stderr[-3000:]
+    text = (out / "report.md").read_text()
+    assert "3 job(s)" in text
+    for c in CONTROLLERS:
+        assert f"| {c} | 2 |" in text  # a summary row per controller, 2 scenarios each
