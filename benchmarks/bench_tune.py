@@ -125,8 +125,21 @@ def bench_memory(run_big=True, big_mode="reverse"):
                                            "compile_s": time.perf_counter() - t0})
         print(rec["compiled_temp_bytes"][-1], flush=True)
     if run_big:
-        S, T, dt = 1000, 100.0, 1e-3
-        prob, data = problem(S, T, dt, checkpoint_every=1000, chunk=50, h_max=1.6)
+        # The planned memory of one step of 10^3 scenarios x 10^5 steps (dt = 1e-3, T = 100 s),
+        # from XLA's compiled memory analysis (compiling only; running it takes tens of minutes
+        # on 2 CPU cores), then a real step of 10^3 scenarios x 10^4 steps.
+        rec["big_plan"] = []
+        for ce, ch in ((100000, 0), (1000, 0), (1000, 50)):
+            prob, data = problem(1000, 100.0, 1e-3, checkpoint_every=ce, chunk=ch, h_max=1.6)
+            prob = prob._replace(grad_mode="reverse")
+            t0 = time.perf_counter()
+            b = _temp_bytes(prob, data)
+            rec["big_plan"].append({"S": 1000, "steps": 100000, "checkpoint_every": ce,
+                                    "scenario_chunk": ch, "temp_GiB": b / 2 ** 30,
+                                    "compile_s": time.perf_counter() - t0})
+            print(rec["big_plan"][-1], flush=True)
+        S, T, dt = 1000, 100.0, 1e-2
+        prob, data = problem(S, T, dt, checkpoint_every=100, chunk=50, h_max=1.6)
         prob = prob._replace(grad_mode=big_mode)
         tn = tu.tuner(prob, tu.make_optimizer("adam", 0.05))
         st = tn.init()
@@ -136,27 +149,30 @@ def bench_memory(run_big=True, big_mode="reverse"):
         jax.block_until_ready(info.loss)
         wall = time.perf_counter() - t0
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20  # KiB -> GiB
-        rec["big"] = {"S": S, "steps": int(round(T / dt)), "checkpoint_every": 1000,
-                      "grad_mode": big_mode,
-                      "scenario_chunk": 50, "temp_GiB": None if b is None else b / 2 ** 30,
-                      "first_step_wall_s_incl_compile": wall, "peak_rss_GiB": rss,
-                      "loss": float(info.loss),
-                      "grad_finite": bool(all(np.isfinite(float(v)) for v in info.grad.values()))}
-        print(rec["big"], flush=True)
+        rec["big_run"] = {"S": S, "steps": int(round(T / dt)), "checkpoint_every": 100,
+                          "scenario_chunk": 50, "grad_mode": big_mode,
+                          "temp_GiB": None if b is None else b / 2 ** 30,
+                          "first_step_wall_s_incl_compile": wall, "peak_rss_GiB": rss,
+                          "loss": float(info.loss),
+                          "grad_finite": bool(all(np.isfinite(float(v))
+                                                  for v in info.grad.values()))}
+        print(rec["big_run"], flush=True)
     return rec
 
 
-def bench_optuna(n_trials=60, grad_steps=60, S=64, T=60.0, dt=1e-2):
+def bench_optuna(n_trials=60, grad_steps=60, S=64, T=60.0, dt=1e-2, lr=0.05):
     """Best training objective reached vs wall time: fpjax-tune (adam, fixed batch) against
     Hydra's Optuna sweeper (TPE, mode=evaluate) on the same objective and scenarios."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     common = [f"tune.batch={S}", f"T={T}", f"dt={dt}", "tune.cap=3000", "tune.tau=3.0",
               "tune.seed=0"]
-    res = {"what": "gradient tuning vs Optuna sweeper", "S": S, "T": T, "dt": dt}
+    res = {"what": "gradient tuning vs Optuna sweeper", "S": S, "T": T, "dt": dt,
+           "grad_steps": grad_steps, "lr": lr, "n_trials": n_trials}
     gdir = ROOT / "outputs" / "bench_tune" / "grad_run"  # run dirs stay out of git
     t0 = time.time()
     cmd = [sys.executable, "-m", "fpjax.cli.tune", "controller.r=1", "controller.p0=2",
            "tune/params=gains_observer", f"tune.steps={grad_steps}", "tune.fresh=false",
+           f"tune.optimizer.learning_rate={lr}",
            "tune.log_every=10", "eval.n=64", "plots=false", f"hydra.run.dir={gdir}"] + common
     subprocess.run(cmd, check=True, env=env, cwd=ROOT)
     grad_total = time.time() - t0
@@ -197,7 +213,8 @@ def bench_optuna(n_trials=60, grad_steps=60, S=64, T=60.0, dt=1e-2):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.8))
-    ax.step(g["wall_s"], g["best"], where="post", label=f"fpjax-tune (adam, {grad_steps} steps)")
+    ax.step(g["wall_s"], g["best"], where="post",
+            label=f"fpjax-tune (adam lr={lr:g}, {grad_steps} steps)")
     ax.step(o["wall_s"], o["best"], where="post", label=f"Optuna TPE ({n_trials} trials)")
     ax.set_xlabel("wall time since launch [s] (incl. start-up and compilation)")
     ax.set_ylabel("best CVaR0.9 tail RMS so far [r/min]")
@@ -329,7 +346,13 @@ def main(argv):
         (OUT / "tune_heldout_2048.json").write_text(json.dumps(bench_heldout(), indent=1))
     if what in ("optuna", "all"):
         n = int(argv[2]) if len(argv) > 2 else 60
-        (OUT / "tune_optuna.json").write_text(json.dumps(bench_optuna(n_trials=n), indent=1))
+        gs = int(argv[3]) if len(argv) > 3 else 60
+        lr = float(argv[4]) if len(argv) > 4 else 0.05
+        tag = argv[5] if len(argv) > 5 else ""
+        res = bench_optuna(n_trials=n, grad_steps=gs, lr=lr)
+        (OUT / f"tune_optuna{tag}.json").write_text(json.dumps(res, indent=1))
+        if tag:
+            os.replace(OUT / "tune_vs_optuna.png", OUT / f"tune_vs_optuna{tag}.png")
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ hydra:
     sampler:
       seed: 0
     params:
-      controller.kp: tag(log, interval(3.0e-4, 6.0e-3))
+      controller.kp: tag(log, interval(1.0e-5, 6.0e-3))
       controller.ki: tag(log, interval(1.0e-4, 5.0e-3))
       controller.p0: tag(log, interval(0.3, 5.0))
   sweep:
