@@ -36,7 +36,7 @@ sweep:
   seed: 0
   chunk: auto        # scenarios per vmapped call, or auto: sized so one chunk's loop states fill
                      # about chunk_mb (cache-sized batches run fastest); never changes results
-  chunk_mb: 64
+  chunk_mb: 128
   progress: true
   notes: null        # text put at the top of the report
 
