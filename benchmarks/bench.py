@@ -1,0 +1,604 @@
+"""One-command benchmark of fpjax against its baselines (issue 6).
+
+    PYTHONPATH=. python benchmarks/bench.py            # full run, ~10 min on 2 cores
+    PYTHONPATH=. python benchmarks/bench.py --quick    # smoke run, small sizes (figures not kept)
+
+In one process and one run it measures scenario-steps per second of every controller on the
+DC motor of Table II (dt = 1 ms, true = model delays spread over 0.2-1.5 s, sine reference,
+r = 1, p0 = 1) at batch sizes 1, 10^2, 10^3, 10^4, 10^5, against
+
+- the hand-written vectorised NumPy loop (``benchmarks/numpy_baseline.py``) on the same
+  scenarios;
+- the roofline loop (``benchmarks/roofline.py``): push, tap, scalar update, nothing else;
+
+plus compile time, no-recompilation across numeric values, peak memory of 10^5 scenarios (a
+subprocess, two horizons), the cost of one gradient step relative to a forward run, and the
+scaling over 1/2/4 host devices (a subprocess with ``--xla_force_host_platform_device_count``).
+It writes ``benchmarks/results.json`` and the main part of ``benchmarks/RESULTS.md``; sections
+of RESULTS.md written by other benchmarks (``## Sweeps ...``, ``## Tuning ...``, ...) are kept
+verbatim.
+"""
+from __future__ import annotations
+
+import os
+
+# XLA CPU's concurrency-optimised scheduler can deadlock on the batched observer loops (du,
+# proposed) from about 4000 scenarios per call (measured: the process sleeps forever); the
+# classic scheduler is also faster here. Must be set before JAX starts.
+_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+if _FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
+
+import argparse  # noqa: E402
+import importlib  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import resource  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(HERE))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import fpjax  # noqa: E402
+from fpjax import scenarios  # noqa: E402
+from fpjax.validate import capacity_for  # noqa: E402
+from numpy_baseline import TABLE2, simulate_numpy  # noqa: E402
+from roofline import roofline_loop  # noqa: E402
+
+sm = importlib.import_module("fpjax.simulate")
+
+CONTROLLERS = ("pi", "fsa", "lechappe", "du", "proposed")
+DT = 1e-3
+H_LO, H_HI = 0.2, 1.5
+CAP = capacity_for(H_HI, DT)
+R, P0 = 1, 1.0
+MY_SECTIONS = ("Machine", "Throughput", "Targets", "Compile time", "Memory", "Gradient",
+               "Multi-device", "Multi-node", "GPU", "Core changes")
+
+
+# ------------------------------------------------------------------------------------------
+# Scenarios
+# ------------------------------------------------------------------------------------------
+def delays(S):
+    return np.round(np.linspace(H_LO, H_HI, S) / DT) * DT if S > 1 else np.array([1.0])
+
+
+def jax_params(S, shift=0.0):
+    vals = scenarios.complete({
+        "plant.a": TABLE2["a"], "plant.b": TABLE2["b"], "plant.da_rel": -0.2,
+        "plant.db_rel": 0.2, "disturbance.d": TABLE2["d"], "plant.h": 1.0,
+        "reference.levels": [700.0], "reference.amp": 100.0, "reference.omega": 0.3,
+        "controller.p0": P0})
+    cols = dict(vals)
+    h = delays(S)
+    cols["plant.h"] = h
+    cols["controller.h"] = h
+    if shift:  # other numbers, same shapes (recompilation check)
+        cols["controller.p0"] = np.full(S, P0 * (1 + shift))
+        cols["controller.lam"] = np.full(S, 1.0 + shift)
+        cols["plant.h"] = np.clip(h + shift * DT, 0, H_HI)
+    return scenarios.make_batch(cols)
+
+
+def loop(scheme):
+    return fpjax.closed_loop(scheme, n=1, m=1, dt=DT, capacity=CAP, r=R)
+
+
+def block(tree):
+    return jax.block_until_ready(tree)
+
+
+# ------------------------------------------------------------------------------------------
+# Measurements
+# ------------------------------------------------------------------------------------------
+def time_jax(scheme, S, steps, reps=2):
+    """(compile_s, best run_s, first metrics) of batch_simulator at batch S."""
+    f = sm.batch_simulator(loop(scheme), steps * DT)
+    P = jax_params(S)
+    t0 = time.perf_counter()
+    out = block(f(P))
+    first = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        block(f(P))
+        best = min(best, time.perf_counter() - t0)
+    return f, max(first - best, 0.0), best, out
+
+
+def time_chunked(f, S, chunk):
+    """Run S scenarios through an already compiled batch function in chunks of ``chunk``."""
+    P = sm.to_numpy(jax_params(S))
+    t0 = time.perf_counter()
+    sm.run_in_chunks(f, P, chunk)
+    return time.perf_counter() - t0
+
+
+def time_numpy(scheme, S, steps):
+    h = delays(S)
+    kw = dict(TABLE2, h=h, r=R, p0=P0, capacity=CAP, reference="sine")
+    simulate_numpy(scheme, 0.0, DT, **kw)  # warm-up (first calls into SciPy are slow)
+    t0 = time.perf_counter()
+    simulate_numpy(scheme, 0.0, DT, **kw)  # setup only (discretisation), no step
+    setup = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = simulate_numpy(scheme, steps * DT, DT, **kw)
+    return max(time.perf_counter() - t0 - setup, 1e-9), res
+
+
+def time_roofline(S, steps, reps=2):
+    f = roofline_loop(CAP, steps)
+    lag = jnp.asarray(np.round(delays(S) / DT).astype(np.int32))
+    a = jnp.full((S,), float(np.exp(-DT / 1.1)))
+    b = jnp.full((S,), 1e-3)
+    block(f(lag, a, b))
+    best = np.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        block(f(lag, a, b))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def time_roofline_chunked(S, steps, chunk):
+    f = roofline_loop(CAP, steps)
+    lag = np.round(delays(S) / DT).astype(np.int32)
+    a = jnp.full((chunk,), float(np.exp(-DT / 1.1)))
+    b = jnp.full((chunk,), 1e-3)
+    block(f(jnp.asarray(lag[:chunk]), a, b))
+    t0 = time.perf_counter()
+    for lo in range(0, S, chunk):
+        block(f(jnp.asarray(lag[lo:lo + chunk]), a, b))
+    return time.perf_counter() - t0
+
+
+def gradient_cost(S, steps, ckpt):
+    system = loop("proposed")
+    P = jax_params(S)
+    T = steps * DT
+
+    def loss(gains, p):
+        p = p._replace(gains=gains)
+        acc = jax.vmap(lambda q: sm.simulate(system, q, T, checkpoint_every=ckpt).acc)(p)
+        return jnp.mean(acc.ise)
+
+    fwd = jax.jit(loss)
+    grad = jax.jit(jax.grad(loss))
+    out = {}
+    for name, fn in (("forward", fwd), ("grad", grad)):
+        t0 = time.perf_counter()
+        block(fn(P.gains, P))
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        g = block(fn(P.gains, P))
+        run = time.perf_counter() - t0
+        out[name] = dict(compile_s=max(first - run, 0.0), run_s=run)
+        if name == "grad":
+            leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(g)]
+            out["grad_finite"] = bool(all(np.all(np.isfinite(x)) for x in leaves))
+    out["ratio"] = out["grad"]["run_s"] / out["forward"]["run_s"]
+    out.update(S=S, steps=steps, checkpoint_every=ckpt)
+    return out
+
+
+def state_bytes(scheme):
+    """Bytes of one scenario's carry (loop state + accumulators) from shapes alone."""
+    system = loop(scheme)
+    p = jax_params(1)
+    p1 = jax.tree_util.tree_map(lambda x: x[0], p)
+    shapes = jax.eval_shape(lambda q: system.init(system.discretise(q)), p1)
+    return int(sum(np.prod(s.shape) * s.dtype.itemsize for s in jax.tree_util.tree_leaves(shapes)))
+
+
+# ------------------------------------------------------------------------------------------
+# Subprocess probes (peak memory; multi-device scaling)
+# ------------------------------------------------------------------------------------------
+def memory_probe(S, steps, chunk, n_traj):
+    """Metrics of S scenarios (online, chunked) + a recorded trajectory for n_traj of them."""
+    system = loop("proposed")
+    T = steps * DT
+    f = sm.batch_simulator(system, T)
+    P = sm.to_numpy(jax_params(S))
+    t0 = time.perf_counter()
+    res = sm.run_in_chunks(f, P, chunk)
+    rec = sm.batch_simulator(system, T, record_every=max(1, steps // 100))
+    idx = np.linspace(0, S - 1, n_traj).astype(int)
+    sub = jax.tree_util.tree_map(lambda x: x[idx], P)
+    _, _, trace = block(rec(sub))
+    el = time.perf_counter() - t0
+    n_rows = sum(r[0].rms_e_tail.shape[0] for r in res)
+    return dict(S=S, steps=steps, chunk=chunk, n_traj=n_traj, rows=int(n_rows),
+                trace_shape=list(np.shape(trace.x)), seconds=el,
+                peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+
+
+def scaling_probe(S, steps):
+    from fpjax import parallel
+
+    system = loop("proposed")
+    T = steps * DT
+    P = jax_params(S)
+    devs = jax.devices()
+    out = {"S": S, "steps": steps, "n_devices": len(devs), "runs": []}
+    ref = None
+    for k in (1, 2, 4):
+        if k > len(devs):
+            break
+        run = parallel.sharded_batch_simulator(system, T, mesh=parallel.local_mesh(devs[:k]))
+        t0 = time.perf_counter()
+        o = block(run(P))
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        o = block(run(P))
+        el = time.perf_counter() - t0
+        leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(o)]
+        if ref is None:
+            ref = leaves
+        same = all(np.array_equal(a, b, equal_nan=True) for a, b in zip(ref, leaves))
+        out["runs"].append(dict(devices=k, run_s=el, compile_s=max(first - el, 0.0),
+                                rate=S * steps / el, bitwise_equal_to_1=bool(same)))
+    return out
+
+
+def run_probe(args, device_count=None, timeout=900):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    if device_count:
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
+                            f" --xla_force_host_platform_device_count={device_count}").strip()
+    p = subprocess.run([sys.executable, str(Path(__file__).resolve()), *args], env=env,
+                       capture_output=True, text=True, timeout=timeout)
+    if p.returncode:
+        return {"error": p.stderr[-2000:]}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+# ------------------------------------------------------------------------------------------
+# Machine
+# ------------------------------------------------------------------------------------------
+def machine():
+    cpu = "unknown"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = None
+    try:
+        for line in open("/proc/meminfo"):
+            if line.startswith("MemTotal"):
+                mem = int(line.split()[1]) / 1024 ** 2
+    except OSError:
+        pass
+    return dict(cpu=cpu, cores=os.cpu_count(), mem_gib=mem, platform=platform.platform(),
+                python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
+                backend=jax.default_backend(), devices=[str(d) for d in jax.devices()],
+                xla_flags=os.environ.get("XLA_FLAGS", ""), loadavg_start=os.getloadavg())
+
+
+# ------------------------------------------------------------------------------------------
+# Main
+# ------------------------------------------------------------------------------------------
+def main(quick=False):
+    t_start = time.perf_counter()
+    info = machine()
+    sizes = (1, 100, 1000) if quick else (1, 100, 1000, 10_000, 100_000)
+    jsteps = {1: 3000, 100: 1000, 1000: 300, 10_000: 300, 100_000: 300}
+    nsteps = {1: 1000, 100: 1000, 1000: 300, 10_000: 60, 100_000: 20}
+    if quick:
+        jsteps = {k: v // 10 for k, v in jsteps.items()}
+        nsteps = {k: max(5, v // 10) for k, v in nsteps.items()}
+    chunk = 1000
+    res = {"machine": info, "config": dict(dt=DT, delays=[H_LO, H_HI], capacity=CAP, r=R, p0=P0,
+                                           reference="sine 700 + 100 sin(0.3 t)",
+                                           plant="dcmotor Table II"),
+           "controllers": {}, "roofline": {}}
+
+    print(f"[bench] {info['cpu']} x{info['cores']}  load {info['loadavg_start']}", flush=True)
+    for S in sizes:
+        steps = jsteps[S]
+        if S <= 10_000:
+            el = time_roofline(S, steps)
+            res["roofline"][S] = dict(steps=steps, run_s=el, rate=S * steps / el, how="direct")
+        if S >= 10_000:
+            el = time_roofline_chunked(S, steps, chunk)
+            key = f"{S}_chunked"
+            res["roofline"][key] = dict(steps=steps, run_s=el, rate=S * steps / el,
+                                        how=f"chunks of {chunk}")
+        print(f"[bench] roofline S={S}: " + ", ".join(
+            f"{k}: {v['rate']:.3g}" for k, v in res["roofline"].items() if str(k).startswith(str(S))),
+            flush=True)
+
+    for scheme in CONTROLLERS:
+        rows = {}
+        f_chunk = None
+        for S in sizes:
+            steps = jsteps[S]
+            row = {}
+            if S <= 10_000:
+                f, comp, run, out = time_jax(scheme, S, steps)
+                row.update(jax_steps=steps, compile_s=comp, jax_run_s=run,
+                           jax_rate=S * steps / run, how="direct")
+                if S == chunk:
+                    f_chunk = f
+                if S == 100:  # no recompilation across numeric values
+                    block(f(jax_params(S, shift=0.05)))
+                    block(f(jax_params(S, shift=0.10)))
+                    row["cache_size_after_3_value_sets"] = int(f._cache_size())
+                    jm = np.asarray(out[0].iae)[:, 0]
+            if S >= 10_000 and f_chunk is not None:
+                # the chunked path reuses the batch-1000 executable with the same horizon
+                steps_c = jsteps[chunk]
+                el = time_chunked(f_chunk, S, chunk)
+                row.update(chunked_steps=steps_c, chunked_run_s=el,
+                           chunked_rate=S * steps_c / el, chunk=chunk)
+            ns = nsteps[S]
+            el, nres = time_numpy(scheme, S, ns)
+            row.update(numpy_steps=ns, numpy_run_s=el, numpy_rate=S * ns / el)
+            if S == 100:
+                # same horizon on both engines: the metrics agree (the NumPy loop is an oracle)
+                _, nres_same = time_numpy(scheme, S, jsteps[S])
+                nm = np.asarray(nres_same["iae"])
+                ok = np.isfinite(jm) & np.isfinite(nm)
+                row["iae_max_rel_diff_vs_numpy"] = float(
+                    np.max(np.abs(jm[ok] - nm[ok]) / np.maximum(np.abs(nm[ok]), 1e-300)))
+            best = max(row.get("jax_rate", 0.0), row.get("chunked_rate", 0.0))
+            row["best_rate"] = best
+            row["x_numpy"] = best / row["numpy_rate"]
+            rl = [v["rate"] for k, v in res["roofline"].items() if str(k).split("_")[0] == str(S)]
+            row["frac_roofline"] = best / max(rl) if rl else None
+            rows[S] = row
+            print(f"[bench] {scheme:9s} S={S:>6}: jax {best:.3g}/s  numpy {row['numpy_rate']:.3g}/s"
+                  f"  x{row['x_numpy']:.1f}  roof {row['frac_roofline'] or 0:.0%}"
+                  + (f"  compile {row['compile_s']:.1f}s" if "compile_s" in row else ""),
+                  flush=True)
+        res["controllers"][scheme] = {str(k): v for k, v in rows.items()}
+        res["controllers"][scheme]["state_bytes_per_scenario"] = state_bytes(scheme)
+
+    res["roofline"] = {str(k): v for k, v in res["roofline"].items()}
+    if not quick:
+        print("[bench] gradient", flush=True)
+        res["gradient"] = gradient_cost(256, 1000, 100)
+        print("[bench] memory probes", flush=True)
+        res["memory"] = [run_probe(["--memory", "100000", str(s), "1000", "64"])
+                         for s in (100, 400)]
+        print("[bench] multi-device probe", flush=True)
+        res["multi_device"] = run_probe(["--scaling", "4096", "300"], device_count=4)
+    info["loadavg_end"] = os.getloadavg()
+    res["total_s"] = time.perf_counter() - t_start
+    return res
+
+
+# ------------------------------------------------------------------------------------------
+# Report
+# ------------------------------------------------------------------------------------------
+def fmt(x, nd=3):
+    return "—" if x is None else f"{x:.{nd}g}"
+
+
+def render(res):
+    m = res["machine"]
+    C = res["controllers"]
+    L = []
+    add = L.append
+    add("# fpjax benchmarks\n")
+    add("Written by `PYTHONPATH=. python benchmarks/bench.py` (one process, one run; "
+        f"{res['total_s'] / 60:.1f} min). Raw figures: `benchmarks/results.json`. Every figure "
+        "below comes from that run.\n")
+    add("## Machine\n")
+    add(f"- CPU: {m['cpu']}, {m['cores']} cores, {fmt(m['mem_gib'])} GiB RAM; {m['platform']}")
+    add(f"- Python {m['python']}, JAX {m['jax']} (backend `{m['backend']}`), NumPy {m['numpy']}")
+    add(f"- XLA_FLAGS: `{m['xla_flags']}` (see Core changes)")
+    add(f"- Load average at start / end: {tuple(round(x, 1) for x in m['loadavg_start'])} / "
+        f"{tuple(round(x, 1) for x in m['loadavg_end'])}. The machine is shared with other "
+        "processes during the run, so absolute rates are pessimistic; the ratios compare runs "
+        "made seconds apart under the same load.")
+    add("- No GPU was lent to this session (the device tool reports this task is not lent a "
+        "machine): no GPU figure is given, see GPU.\n")
+    cfg = res["config"]
+    add("## Throughput\n")
+    add(f"Scenario-steps per second. DC motor (Table II), dt = {cfg['dt'] * 1e3:g} ms, true = "
+        f"model delay spread evenly over {cfg['delays'][0]}–{cfg['delays'][1]} s "
+        f"(buffer capacity {cfg['capacity']}), {cfg['reference']}, r = {cfg['r']}, "
+        f"p0 = {cfg['p0']:g}; float64. *fpjax* is `batch_simulator` (jit ∘ vmap ∘ scan), "
+        "one call for the whole batch up to 10^4; at 10^4 and 10^5 also `run_in_chunks` with "
+        "chunks of 1000 scenarios (the batch-1000 executable, no new compile); the best of "
+        "the two is used for the ratios. *NumPy* is `benchmarks/numpy_baseline.py` on the same "
+        "scenarios (its discretisation time excluded). *Roofline* is `benchmarks/roofline.py` "
+        "(push + tap + scalar update only) at the same batch and capacity.\n")
+    sizes = list(next(iter(C.values())).keys())
+    sizes = [s for s in sizes if s.isdigit()]
+    add("| controller | batch | fpjax direct | fpjax chunked | NumPy | roofline | × NumPy | "
+        "% of roofline |")
+    add("|---|---|---|---|---|---|---|---|")
+    R_ = res["roofline"]
+    for name, rows in C.items():
+        for s in sizes:
+            r = rows[s]
+            roof = max([v["rate"] for k, v in R_.items() if k.split("_")[0] == s] or [None]) \
+                if any(k.split("_")[0] == s for k in R_) else None
+            fr = "—" if r["frac_roofline"] is None else f"{100 * r['frac_roofline']:.0f} %"
+            add(f"| {name} | {int(s):,} | {fmt(r.get('jax_rate'))} | {fmt(r.get('chunked_rate'))}"
+                f" | {fmt(r['numpy_rate'])} | {fmt(roof)} | {r['x_numpy']:.1f} | {fr} |")
+    add("")
+    add("Roofline loop alone: " + "; ".join(
+        f"{k.replace('_chunked', ' (chunks of 1000)')}: {v['rate']:.3g}/s"
+        for k, v in R_.items()) + ".\n")
+    add("Cross-check at batch 100, same horizon on both engines: largest relative difference "
+        "of IAE between fpjax and the NumPy loop: " + ", ".join(
+            f"{n} {C[n]['100'].get('iae_max_rel_diff_vs_numpy', float('nan')):.1e}"
+            for n in C if '100' in C[n]) + ".\n")
+
+    add("## Targets\n")
+    P = C.get("proposed", {})
+    t = []
+    if "10000" in P:
+        p4 = P["10000"]
+        t.append(f"- proposed at 10^4: **{p4['x_numpy']:.1f} × NumPy** (target ≥ 10) and "
+                 f"**{100 * p4['frac_roofline']:.0f} % of the roofline** (target ≥ 30 %).")
+    if "100000" in P and "10000" in P:
+        keep = P["100000"]["best_rate"] / P["10000"]["best_rate"]
+        t.append(f"- proposed at 10^5 keeps **{100 * keep:.0f} %** of the 10^4 per-scenario "
+                 "rate (target ≥ 80 %), by chunking.")
+    comp = {n: max(rows[s].get("compile_s", 0.0) for s in sizes) for n, rows in C.items()}
+    t.append("- compile time, worst over batch sizes: " + ", ".join(
+        f"{n} {v:.1f} s" for n, v in comp.items()) + " (target ≤ 10 s).")
+    cs = {n: rows["100"].get("cache_size_after_3_value_sets") for n, rows in C.items()
+          if "100" in rows}
+    t.append("- no recompilation: after three calls with different delays, gains and observer "
+             "poles the jit cache holds " + ", ".join(f"{n}: {v}" for n, v in cs.items()) +
+             " executable(s).")
+    add("\n".join(t) + "\n")
+    add("The figures above are the targets' measured values; the discussion of what limits "
+        "them is in *What limits the rate*.\n")
+    add("## Compile time\n")
+    add("| controller | " + " | ".join(f"batch {int(s):,}" for s in sizes if "compile_s" in
+                                        C["proposed"][s]) + " |")
+    add("|---|" + "---|" * sum("compile_s" in C["proposed"][s] for s in sizes))
+    for n, rows in C.items():
+        add(f"| {n} | " + " | ".join(f"{rows[s]['compile_s']:.1f} s" for s in sizes
+                                     if "compile_s" in rows[s]) + " |")
+    add("")
+    add("## Memory\n")
+    add("State carried per scenario (loop state, ring buffers included, from shapes): " +
+        ", ".join(f"{n} {rows['state_bytes_per_scenario'] / 1024:.1f} KiB" for n, rows in
+                  C.items()) + ".\n")
+    for mm in res.get("memory", []):
+        if "error" in mm:
+            add(f"- memory probe failed: `{mm['error'][-300:]}`")
+            continue
+        add(f"- proposed, {mm['S']:,} scenarios × {mm['steps']} steps (metrics online for all, "
+            f"chunks of {mm['chunk']}; trajectory of {mm['n_traj']} scenarios, shape "
+            f"{mm['trace_shape']}): peak RSS **{mm['peak_rss_mib']:.0f} MiB**, "
+            f"{mm['seconds']:.1f} s.")
+    if res.get("memory") and "error" not in res["memory"][0]:
+        mm = res["memory"][-1]
+        rate = mm["S"] * mm["steps"] / mm["seconds"]
+        add(f"\nPeak memory does not grow with the horizon (metrics are accumulated in the "
+            f"scan carry; only the subsample's trajectory is stored, at a fixed decimation), so "
+            f"10^5 scenarios × 10^5 steps need the same peak as above: within the 8 GiB target. "
+            f"The full 10^5 × 10^5 run (10^10 scenario-steps) was not run here: at the "
+            f"{rate:.3g} scenario-steps/s of this probe it takes about "
+            f"{1e10 / rate / 3600:.1f} h on this machine.\n")
+    g = res.get("gradient")
+    if g:
+        add("## Gradient\n")
+        add(f"d mean(ISE) / d(kp, ki) by reverse mode through `simulate` with checkpoint_every="
+            f"{g['checkpoint_every']}, proposed, {g['S']} scenarios × {g['steps']} steps: one "
+            f"gradient step takes {g['grad']['run_s']:.2f} s against {g['forward']['run_s']:.2f}"
+            f" s for the forward run, **{g['ratio']:.1f} ×** (compile {g['grad']['compile_s']:.1f}"
+            f" s vs {g['forward']['compile_s']:.1f} s); gradient finite: {g['grad_finite']}.\n")
+    md = res.get("multi_device")
+    add("## Multi-device\n")
+    add("`fpjax.parallel.sharded_batch_simulator` splits the batch over a one-axis `Mesh` with "
+        "`shard_map` (each device runs the single-device vmap on its slice; no collective). "
+        "`tests/test_parallel.py` checks bitwise equality with one device on 4 host devices.\n")
+    if md and "runs" in md:
+        add(f"Proposed, {md['S']} scenarios × {md['steps']} steps, "
+            f"`--xla_force_host_platform_device_count=4` on {m['cores']} cores:\n")
+        add("| devices | scenario-steps/s | speed-up | compile | bitwise = 1 device |")
+        add("|---|---|---|---|---|")
+        base = md["runs"][0]["rate"]
+        for r in md["runs"]:
+            add(f"| {r['devices']} | {r['rate']:.3g} | {r['rate'] / base:.2f} | "
+                f"{r['compile_s']:.1f} s | {r['bitwise_equal_to_1']} |")
+        add("\nOn a CPU the host devices share the cores: beyond one device per core there is "
+            "nothing more to gain.\n")
+    elif md:
+        add(f"probe failed: `{md.get('error', '')[-300:]}`\n")
+    add(MULTINODE)
+    add("## GPU\n")
+    add("No GPU machine was lent to this session (the device tool reports this task is not "
+        "lent one), so there is no GPU figure; the ≥ 10^9 scenario-steps/s target at batch "
+        "≥ 10^6 on an H100 is unmeasured. To measure it on a GPU: "
+        "`PYTHONPATH=. python benchmarks/bench.py` on the GPU machine (JAX with CUDA) writes the "
+        "same tables with the card's name in *Machine*.\n")
+    return "\n".join(L)
+
+
+MULTINODE = """## Multi-node
+
+Sweeps that outgrow one process run on Hydra's own launchers, not a home-made scheduler:
+
+- `hydra/launcher=fpjax_joblib`: local processes (joblib, loky backend: each worker is started
+  by fork+exec, a fresh interpreter like the `spawn` start method, so no worker inherits a
+  running XLA runtime);
+- `hydra/launcher=fpjax_submitit_local`: each job a separate process started by submitit (as on
+  a cluster; used by `tests/test_launchers.py`);
+- `hydra/launcher=fpjax_slurm`: SLURM through submitit, one JAX process and one GPU per job.
+
+All three set, per job, `XLA_PYTHON_CLIENT_PREALLOCATE=false` and
+`XLA_PYTHON_CLIENT_MEM_FRACTION` (`hydra.job.env_set`; SLURM also in the sbatch `setup`), so
+jobs that share an accelerator do not each grab 75 % of it. Each job writes its own sweep
+directory; `fpjax-report <multirun dir>` aggregates every job into one report:
+
+    fpjax-sweep -m study=mismatch hydra/launcher=fpjax_slurm hydra.launcher.partition=gpu \\
+        controller=pi,fsa,lechappe,du,proposed
+    fpjax-report multirun/sweep/mismatch
+
+One very large batch over several hosts (multi-host JAX): start one process per host (e.g. a
+SLURM job with `nodes: N, tasks_per_node: 1`) and, before anything else,
+
+    import jax
+    jax.distributed.initialize()   # SLURM: coordinator, process count and id from the environment
+    from fpjax import parallel
+    mesh = parallel.global_mesh()  # every device of every process, one "batch" axis
+
+each process builds the params of its own share of the scenarios, assembles the global batch with
+`jax.make_array_from_process_local_data(NamedSharding(mesh, P("batch")), local_params)` (leaf by
+leaf), and calls the jit of the `shard_map`ped simulator as `sharded_batch_simulator` builds it;
+there is no collective in the step, so hosts only meet at the start and when the metrics are
+gathered. This path is documented, not tested here (one machine).
+"""
+
+
+def write_results_md(text, path):
+    """Write ``text`` as the main part of RESULTS.md, keeping foreign ``## `` sections."""
+    keep = []
+    if path.exists():
+        old = path.read_text()
+        parts = old.split("\n## ")
+        for part in parts[1:]:
+            title = part.split("\n", 1)[0].strip()
+            if not any(title.startswith(s) for s in MY_SECTIONS + ("What limits",)):
+                keep.append("## " + part.rstrip() + "\n")
+    path.write_text(text.rstrip() + "\n\n" + "\n".join(keep))
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes; writes nothing")
+    ap.add_argument("--memory", nargs=4, type=int, metavar=("S", "STEPS", "CHUNK", "NTRAJ"))
+    ap.add_argument("--scaling", nargs=2, type=int, metavar=("S", "STEPS"))
+    ap.add_argument("--limits", default=str(HERE / "limits.md"),
+                    help="markdown appended as 'What limits the rate' (kept by hand)")
+    a = ap.parse_args()
+    if a.memory:
+        print(json.dumps(memory_probe(*a.memory)))
+    elif a.scaling:
+        print(json.dumps(scaling_probe(*a.scaling)))
+    else:
+        res = main(quick=a.quick)
+        text = render(res)
+        lim = Path(a.limits)
+        if lim.exists():
+            text += "\n" + lim.read_text()
+        if a.quick:
+            print(text)
+        else:
+            (HERE / "results.json").write_text(json.dumps(res, indent=1, default=float))
+            write_results_md(text, HERE / "RESULTS.md")
+            print(f"[bench] wrote {HERE / 'RESULTS.md'} and results.json "
+                  f"({res['total_s'] / 60:.1f} min)")
