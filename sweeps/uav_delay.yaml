@@ -15,6 +15,8 @@ T: 80.0
 h_max: 2.0
 sim:
   bound: 1.0e3
+reference:
+  name: figure-eight (plant.reference)   # the UAV reads its reference from plant.reference
 sweep:
   name: uav_delay
   axes:

@@ -15,6 +15,8 @@ T: 60.0
 h_max: 1.0
 sim:
   bound: 1.0e3
+reference:
+  name: figure-eight (plant.reference)   # the UAV reads its reference from plant.reference
 sweep:
   name: uav_mismatch
   axes:
