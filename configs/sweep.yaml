@@ -37,6 +37,7 @@ sweep:
   chunk: auto        # scenarios per vmapped call, or auto: sized so one chunk's loop states fill
                      # about chunk_mb (cache-sized batches run fastest); never changes results
   chunk_mb: 128
+  devices: all       # devices the chunk is split over (on a CPU fpjax-sweep makes one per core)
   progress: true
   notes: null        # text put at the top of the report
 

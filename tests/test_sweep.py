@@ -1,7 +1,7 @@
 """fpjax.sweep and fpjax-sweep: axis specs and their errors, the scenario design (grid product,
 Monte-Carlo keys independent of chunking), knob mapping, the chunked runner, and end to end:
 a sweep killed mid-way (SIGKILL of a real process) and rerun equals an uninterrupted run with
-another chunk size, row for row; a finished rerun is a no-op; bad input writes nothing."""
+another chunk size and device count, row for row; a finished rerun is a no-op; bad input writes nothing."""
 import json
 import os
 import signal
@@ -249,12 +249,13 @@ ARGS = ["T=10", "dt=0.001", "h_max=1.5", "sweep.samples=20", "sweep.seed=5",
         "report.enabled=false", "report.trajectories=0", "sweep.progress=false"]
 
 
-def _sweep(outdir, *extra, wait=True):
+def _sweep(outdir, *extra, wait=True, devices=2):
     cmd = [sys.executable, "-m", "fpjax.cli.sweep", *ARGS, f"hydra.run.dir={outdir}", *extra]
+    env = {**ENV, "FPJAX_CPU_DEVICES": str(devices)}  # XLA host devices the chunk is split over
     if not wait:
-        return subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 cwd=outdir.parent)
-    return subprocess.run(cmd, env=ENV, capture_output=True, text=True, cwd=outdir.parent,
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=outdir.parent,
                           timeout=300)
 
 
@@ -285,8 +286,10 @@ def test_killed_sweep_resumes_to_the_uninterrupted_table(tmp_path):
         assert p.stat().st_mtime_ns == stamps[p.name]
 
     straight = tmp_path / "straight"
-    ok = _sweep(straight, "sweep.chunk=7")  # another chunk size (padded last chunk)
+    # another chunk size (padded last chunk) and one device instead of two
+    ok = _sweep(straight, "sweep.chunk=7", devices=1)
     assert ok.returncode == 0, ok.stderr[-2000:]
+    assert "on 1 device(s)" in ok.stderr and "on 2 device(s)" in rerun.stderr
     a, b = _table(killed), _table(straight)
     assert list(a) == list(b) and len(a["scenario"]) == 40
     for k in a:

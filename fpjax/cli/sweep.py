@@ -36,9 +36,9 @@ from fpjax.cli.paths import config_dir, sweeps_dir
 from fpjax.validate import FpjaxInputError
 
 # Settings that do not change a sweep's rows (left out of its fingerprint).
-NON_RESULT_KEYS = ("chunk", "progress")
+NON_RESULT_KEYS = ("chunk", "chunk_mb", "progress", "devices")
 # Overrides left out of the output directory's name (they do not change the rows).
-DIRNAME_EXCLUDE = ("sweep.chunk", "sweep.progress")
+DIRNAME_EXCLUDE = ("sweep.chunk", "sweep.chunk_mb", "sweep.progress", "sweep.devices")
 
 
 def dirname(overrides) -> str:
@@ -148,7 +148,7 @@ def plan(cfg: DictConfig) -> dict:
     # the axes as parsed: [linspace, 0, 1, 3] and {linspace: [0, 1, 3]} are the same sweep
     ident["sweep"]["axes"] = [[a.name, a.kind, list(a.args)] for a in axes]
     return {"kind": kind, "scheme": scheme, "design": dsg, "columns": cols, "T": T, "dt": dt,
-            "dtype": dtype, "chunk": chunk, "resolved": resolved,
+            "dtype": dtype, "chunk": chunk, "resolved": resolved, "devices": _devices(cfg),
             "fingerprint": sw.fingerprint(ident)}
 
 
@@ -194,7 +194,27 @@ def _metric_table(kind, out: dict) -> dict:
     return table
 
 
-def _batch_fn(kind, system, T, dtype, record_every=0):
+def _devices(cfg) -> int:
+    import jax
+
+    want = cfg.sweep.get("devices", "all")
+    n = jax.local_device_count()
+    if str(want) in ("all", "auto", "None"):
+        return n
+    try:
+        k = int(want)
+    except (TypeError, ValueError):
+        k = 0
+    if not 1 <= k <= n:
+        raise FpjaxInputError(f"sweep.devices={want}: give all or 1..{n} (this process sees {n} "
+                              "device(s); on a CPU fpjax-sweep makes one per core)")
+    return k
+
+
+def _batch_fn(kind, system, T, dtype, record_every=0, n_dev=1):
+    """jit(vmap(one scenario)) over a dict of knob columns; with ``n_dev`` > 1 the chunk is split
+    over that many devices (shard_map, no collectives: each device runs the same per-scenario
+    program, so the rows do not depend on the device count)."""
     import jax
 
     from fpjax.simulate import METRIC_NAMES
@@ -207,7 +227,58 @@ def _batch_fn(kind, system, T, dtype, record_every=0):
         out["effort"] = res.acc.effort
         return out
 
-    return jax.jit(jax.vmap(one))
+    # XLA specialises a batch of one (a squeezed dimension, other kernels, other round-off):
+    # every call gets at least 2 scenarios per device, so rows never depend on the chunk size
+    # or the device count.
+    if n_dev <= 1:
+        run, shard = jax.jit(jax.vmap(one)), None
+    else:
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        from fpjax.parallel import AXIS, local_mesh
+
+        mesh = local_mesh(jax.local_devices()[:n_dev])
+        spec = PartitionSpec(AXIS)
+        run = jax.jit(jax.shard_map(jax.vmap(one), mesh=mesh, in_specs=spec, out_specs=spec,
+                                    check_vma=False))
+        shard = NamedSharding(mesh, spec)
+    return _Padded(run, shard, n_dev)
+
+
+class _Padded:
+    """A batched function called on row-padded inputs (a multiple of the device count, at least
+    2 rows per device, repeating the last scenario); the padding rows are cut from the output.
+    ``lower(cols).compile()`` mirrors a jitted function's AOT path."""
+
+    def __init__(self, f, shard, n_dev):
+        self.f, self.shard, self.n_dev = f, shard, n_dev
+
+    def _pad(self, cols):
+        S = len(next(iter(cols.values())))
+        n = max(2 * self.n_dev, S + (-S % self.n_dev))
+        idx = np.minimum(np.arange(n), S - 1)
+        cols = {k: np.asarray(v)[idx] for k, v in cols.items()}
+        if self.shard is not None:
+            import jax
+
+            cols = jax.device_put(cols, self.shard)
+        return cols, S
+
+    def __call__(self, cols):
+        import jax
+
+        padded, S = self._pad(cols)
+        return jax.tree_util.tree_map(lambda a: a[:S], self.f(padded))
+
+    def lower(self, cols):
+        outer = self
+
+        class _Lowered:
+            def compile(self):
+                return _Padded(outer.f.lower(outer._pad(cols)[0]).compile(), outer.shard,
+                               outer.n_dev)
+
+        return _Lowered()
 
 
 def _write_config(out: Path, resolved: dict) -> None:
@@ -230,7 +301,9 @@ def execute(cfg: DictConfig, out: Path, log=_log) -> dict:
                 and (out / "summary.json").exists() and (out / "results.npz").exists()):
             log(f"fpjax-sweep: {out} is complete (fingerprint {p['fingerprint']}): nothing to do")
             return json.loads((out / "summary.json").read_text())
-    manifest = {"fingerprint": p["fingerprint"], "n_scenarios": dsg.n, "chunk": p["chunk"],
+    first_chunk = min(p["chunk"], dsg.n)
+    first_chunk += -first_chunk % p["devices"]  # same share per device (a resume keeps its own)
+    manifest = {"fingerprint": p["fingerprint"], "n_scenarios": dsg.n, "chunk": first_chunk,
                 "controller": p["scheme"], "plant_kind": kind.name,
                 "axes": [{"name": a.name, "kind": a.kind, "args": list(a.args)}
                          for a in dsg.axes],
@@ -239,11 +312,12 @@ def execute(cfg: DictConfig, out: Path, log=_log) -> dict:
     manifest = sw.open_manifest(out, manifest)
     _write_config(out, p["resolved"])
     chunk = int(manifest["chunk"])
+    n_dev = p["devices"]
     steps = int(round(p["T"] / p["dt"]))
     log(f"fpjax-sweep: {p['scheme']}: {dsg.n} scenarios × {steps} steps in chunks of {chunk} "
-        f"-> {out}")
+        f"on {n_dev} device(s) -> {out}")
     system = kind.system(cfg, p["scheme"])
-    fn = _batch_fn(kind, system, p["T"], p["dtype"])
+    fn = _batch_fn(kind, system, p["T"], p["dtype"], n_dev=n_dev)
     timing = {}
 
     def compile_once(example):
@@ -430,8 +504,21 @@ def _argv(argv: list[str]) -> list[str]:
     return out
 
 
+def _cpu_devices() -> None:
+    """One XLA host device per core (``FPJAX_CPU_DEVICES`` overrides the count): XLA CPU runs a
+    scan's small per-step kernels on one thread, so a chunk split over host devices uses every
+    core. Must run before JAX's backend starts (nothing at import time starts it)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return
+    n = int(os.environ.get("FPJAX_CPU_DEVICES", os.cpu_count() or 1))
+    if n > 1:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
 def main() -> None:
     """Console entry point (``fpjax-sweep``)."""
+    _cpu_devices()
     sys.argv = [sys.argv[0]] + _argv(sys.argv[1:])
     _hydra_main()
 
