@@ -112,12 +112,12 @@ def bench_memory(run_big=True, big_mode="reverse"):
     of 10^3 scenarios x 10^5 steps (dt = 1e-3, T = 100 s) with chunked remat."""
     rec = {"what": "memory of the tuning step", "compiled_temp_bytes": []}
     for S, T, dt, ce, ch in ((64, 20.0, 1e-3, 20000, 0), (64, 20.0, 1e-3, 141, 0),
-                             (64, 20.0, 1e-3, 141, 16)):
+                             (64, 20.0, 1e-3, 0, 0), (64, 20.0, 1e-3, 0, 16)):
         prob, data = problem(S, T, dt, ce, ch, h_max=1.6)
         prob = prob._replace(grad_mode="reverse")
         t0 = time.perf_counter()
         b = _temp_bytes(prob, data)
-        label = ("reverse, no remat (one block)" if ce == 20000 else
+        label = ("reverse, one block (no remat)" if ce == 20000 else
                  f"reverse, checkpoint_every={tu._checkpoint_every(prob)}") + \
             (f", scenario_chunk={ch}" if ch else "")
         rec["compiled_temp_bytes"].append({"S": S, "steps": int(round(T / dt)), "config": label,
@@ -129,17 +129,18 @@ def bench_memory(run_big=True, big_mode="reverse"):
         # from XLA's compiled memory analysis (compiling only; running it takes tens of minutes
         # on 2 CPU cores), then a real step of 10^3 scenarios x 10^4 steps.
         rec["big_plan"] = []
-        for ce, ch in ((100000, 0), (1000, 0), (1000, 50)):
+        for ce, ch in ((100000, 0), (1000, 0), (0, 0), (0, 50)):
             prob, data = problem(1000, 100.0, 1e-3, checkpoint_every=ce, chunk=ch, h_max=1.6)
             prob = prob._replace(grad_mode="reverse")
             t0 = time.perf_counter()
             b = _temp_bytes(prob, data)
-            rec["big_plan"].append({"S": 1000, "steps": 100000, "checkpoint_every": ce,
+            rec["big_plan"].append({"S": 1000, "steps": 100000,
+                                    "checkpoint_every": tu._checkpoint_every(prob),
                                     "scenario_chunk": ch, "temp_GiB": b / 2 ** 30,
                                     "compile_s": time.perf_counter() - t0})
             print(rec["big_plan"][-1], flush=True)
         S, T, dt = 1000, 100.0, 1e-2
-        prob, data = problem(S, T, dt, checkpoint_every=100, chunk=50, h_max=1.6)
+        prob, data = problem(S, T, dt, checkpoint_every=0, chunk=50, h_max=1.6)
         prob = prob._replace(grad_mode=big_mode)
         tn = tu.tuner(prob, tu.make_optimizer("adam", 0.05))
         st = tn.init()
@@ -149,7 +150,8 @@ def bench_memory(run_big=True, big_mode="reverse"):
         jax.block_until_ready(info.loss)
         wall = time.perf_counter() - t0
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20  # KiB -> GiB
-        rec["big_run"] = {"S": S, "steps": int(round(T / dt)), "checkpoint_every": 100,
+        rec["big_run"] = {"S": S, "steps": int(round(T / dt)),
+                          "checkpoint_every": tu._checkpoint_every(prob),
                           "scenario_chunk": 50, "grad_mode": big_mode,
                           "temp_GiB": None if b is None else b / 2 ** 30,
                           "first_step_wall_s_incl_compile": wall, "peak_rss_GiB": rss,
@@ -158,6 +160,21 @@ def bench_memory(run_big=True, big_mode="reverse"):
                                                   for v in info.grad.values()))}
         print(rec["big_run"], flush=True)
     return rec
+
+
+def bench_memory_auto():
+    """Planned temp memory with the automatic remat block (and with scenario chunks)."""
+    rows = []
+    for S, T, ch in ((64, 20.0, 0), (64, 20.0, 16), (1000, 100.0, 0), (1000, 100.0, 50)):
+        prob, data = problem(S, T, 1e-3, 0, ch, h_max=1.6)
+        prob = prob._replace(grad_mode="reverse")
+        t0 = time.perf_counter()
+        b = _temp_bytes(prob, data)
+        rows.append({"S": S, "steps": int(round(T / 1e-3)),
+                     "checkpoint_every": tu._checkpoint_every(prob), "scenario_chunk": ch,
+                     "temp_GiB": b / 2 ** 30, "compile_s": time.perf_counter() - t0})
+        print(rows[-1], flush=True)
+    return {"what": "planned temp memory, automatic remat block (reverse mode)", "rows": rows}
 
 
 def bench_optuna(n_trials=60, grad_steps=60, S=64, T=60.0, dt=1e-2, lr=0.05):
@@ -335,6 +352,8 @@ def main(argv):
         (OUT / "tune_cost.json").write_text(json.dumps(bench_cost(), indent=1))
     if what in ("memory", "all"):
         (OUT / "tune_memory.json").write_text(json.dumps(bench_memory(), indent=1))
+    if what in ("memory_auto",):
+        (OUT / "tune_memory_auto.json").write_text(json.dumps(bench_memory_auto(), indent=1))
     if what in ("memory_small",):
         (OUT / "tune_memory.json").write_text(json.dumps(bench_memory(False), indent=1))
     if what in ("memory_big_forward",):

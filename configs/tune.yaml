@@ -37,9 +37,10 @@ tune:
   cap_factor: 100.0
   div_weight: 1.0    # barrier for a scenario that still reaches train_bound (multiples of cap)
   train_bound: null  # divergence bound while tuning (null: 1e100 in float64, 1e15 in float32)
-  grad_mode: auto       # forward (one JVP lane per knob: memory flat in T) | reverse (remat)
-                        # | auto (forward for <= 8 knobs)
-  checkpoint_every: 0   # reverse mode: remat block in steps (0: about sqrt(T/dt))
+  grad_mode: auto       # reverse (remat; auto) | forward (one JVP lane per knob: memory flat
+                        # in T, cost grows with the number of knobs)
+  checkpoint_every: 0   # reverse mode: remat block in steps (0: auto, balancing the stored
+                        # carries, which hold the delay buffers, against per-step residuals)
   scenario_chunk: 0     # >0: scenarios per checkpointed chunk (memory of one chunk at a time)
   log_every: 10
   name: tuned        # the tuned values go to <run dir>/tuned/<name>.yaml

@@ -18,9 +18,9 @@ Pure JAX + optax (no Hydra). The pieces:
 - :func:`aggregate` — ``mean``, ``cvar`` (mean of the worst ``1-α`` fraction, exact for a finite
   sample, α traced) or ``lse`` (smooth worst case ``τ log mean e^{L/τ}``).
 - :func:`tuner` — builds ``init`` and a once-jitted ``step`` (value, grad, optax update).
-  Gradients by forward mode for a few knobs (one JVP lane per knob, vmapped: no stored
-  trajectory, memory flat in T) or by reverse mode with ``jax.checkpoint`` per time block and,
-  optionally, per scenario chunk (``lax.map`` over rematerialised chunks) for long horizons.
+  Gradients by reverse mode with ``jax.checkpoint`` per time block and, optionally, per
+  scenario chunk (``lax.map`` over rematerialised chunks) for long horizons (the default), or by
+  forward mode (one JVP lane per knob, vmapped: no stored trajectory, memory flat in T).
 - :func:`evaluate` — held-out Monte-Carlo metrics of given knob values.
 
 Barrier design. During tuning the divergence bound is raised (``train_bound``, default 1e100
@@ -332,10 +332,10 @@ class Problem(NamedTuple):
     batch: int
     cost: str = "ise"
     risk: str = "mean"
-    checkpoint_every: int = 0  # 0: auto (≈ sqrt of the number of steps)
+    checkpoint_every: int = 0  # 0: auto (see auto_checkpoint)
     scenario_chunk: int = 0  # 0: whole batch at once; else lax.map over checkpointed chunks
     dtype: object = jnp.float64
-    grad_mode: str = "auto"  # reverse | forward | auto (forward for <= FORWARD_MAX knobs)
+    grad_mode: str = "auto"  # reverse | forward | auto (= reverse)
 
 
 class Data(NamedTuple):
@@ -347,13 +347,27 @@ class Data(NamedTuple):
     hi: dict
 
 
-def auto_checkpoint(steps: int) -> int:
-    return max(1, int(round(math.sqrt(steps))))
+RESIDUAL_FLOATS = 20  # reverse-mode residuals per step and scenario (measured: ~19, proposed)
+
+
+def auto_checkpoint(steps: int, carry_floats: int = 0) -> int:
+    """Remat block length. Reverse mode stores one carry per block plus, inside the block being
+    differentiated, the per-step residuals; the carry holds the delay buffers (thousands of
+    floats at dt = 1e-3) while a step's residuals are ~20 floats. Memory ``(steps/B) carry +
+    B resid`` is smallest at ``B = sqrt(steps carry / resid)`` (far longer blocks than the
+    textbook sqrt(steps) when buffers are long)."""
+    carry = max(int(carry_floats), RESIDUAL_FLOATS)
+    return max(1, min(steps, int(round(math.sqrt(steps * carry / RESIDUAL_FLOATS)))))
+
+
+def _carry_floats(system) -> int:
+    # plant input buffer (capacity x m) + predictor buffer (capacity x (m + 2n)) + small state
+    return system.capacity * (2 * system.m + 2 * system.n) + 16 * (system.n + system.m)
 
 
 def _checkpoint_every(prob: Problem) -> int:
     steps = n_steps(prob.T, prob.system.dt)
-    ce = prob.checkpoint_every or auto_checkpoint(steps)
+    ce = prob.checkpoint_every or auto_checkpoint(steps, _carry_floats(prob.system))
     return min(int(ce), steps)
 
 
@@ -416,15 +430,14 @@ class StepInfo(NamedTuple):
     J_mean: jnp.ndarray
 
 
-FORWARD_MAX = 8
 GRAD_MODES = ("auto", "forward", "reverse")
 
 
 def value_and_grad_forward(f):
     """``value_and_grad(f, has_aux=True)`` by forward mode: one JVP per tuned knob, vmapped
     over the basis tangents (the primal is shared by the lanes, not recomputed). For a handful
-    of knobs through 10^4-10^5 scan steps this needs no stored trajectory at all (memory flat in
-    T) and, on CPU, costs a few forward passes where reverse mode costs tens."""
+    of knobs through 10^4-10^5 scan steps this needs no stored trajectory at all (memory flat
+    in T); its cost grows with the number of knobs."""
 
     def g(z, *args):
         flat, unravel = jax.flatten_util.ravel_pytree(z)
@@ -442,11 +455,12 @@ def value_and_grad_forward(f):
 
 
 def grad_mode_of(prob: Problem) -> str:
+    """``auto`` is reverse mode: with the automatic remat block it measured 2.3x faster than
+    forward mode even for 3 knobs (benchmarks/RESULTS.md). Forward mode stays available for
+    memory that does not grow with T."""
     if prob.grad_mode not in GRAD_MODES:
         raise ValueError(f"unknown grad_mode {prob.grad_mode!r}; use one of {GRAD_MODES}")
-    if prob.grad_mode == "auto":
-        return "forward" if len(prob.specs) <= FORWARD_MAX else "reverse"
-    return prob.grad_mode
+    return "reverse" if prob.grad_mode == "auto" else prob.grad_mode
 
 
 def tuner(prob: Problem, optimizer) -> Tuner:

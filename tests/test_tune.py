@@ -48,8 +48,8 @@ def _problem(grad_mode):
 @pytest.fixture(scope="module")
 def proposed():
     """Proposed controller (r = 1) on the DC motor with a 1 s delay, 3 sampled scenarios,
-    dt = 1e-2, T = 8 s: one compiled step (forward-mode gradients, the default for a few knobs)
-    and one compiled loss shared by the tests below."""
+    dt = 1e-2, T = 8 s: one compiled step (reverse mode with remat, the default) and one
+    compiled loss shared by the tests below."""
     return _problem("auto")
 
 
@@ -58,7 +58,7 @@ def test_gradient_matches_central_differences(proposed, mode):
     """d(mean ISE)/d(kp, ki, p0) through the whole delayed loop vs central differences, for
     forward mode (JVP lanes) and reverse mode (jax.checkpoint blocks)."""
     tn, data = proposed
-    step = tn.step if mode == "forward" else _problem("reverse")[0].step
+    step = tn.step if mode == "reverse" else _problem("forward")[0].step
     key = jax.random.PRNGKey(3)
     st = tn.init()
     _, info = step(st, key, data)

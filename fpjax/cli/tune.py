@@ -91,7 +91,7 @@ def ranges_from_cfg(cfg):
     return out, bool(unc.get("hhat_follows_h", True))
 
 
-def _check(cfg, scheme, specs, ranges, values):
+def _check(cfg, scheme, specs, ranges):
     from fpjax import tune as tu
 
     check_cfg(cfg, [scheme])
@@ -118,9 +118,6 @@ def _check(cfg, scheme, specs, ranges, values):
         if k in ranges and ranges[k][1] > float(cfg.h_max) + 1e-12:
             raise FpjaxInputError(f"tune.uncertainty.ranges.{k} reaches {ranges[k][1]} s, beyond "
                                   f"h_max={cfg.h_max}: raise h_max (e.g. h_max={ranges[k][1]})")
-    if "controller.h" in [s.knob for s in specs] and not any(
-            s.knob == "controller.h" and s.transform == "sigmoid" for s in specs):
-        pass  # a tuned model delay is checked on the initial batch below
 
 
 def _problem(cfg, system, specs, sampler, dtype, T, batch):
@@ -158,7 +155,7 @@ def setup(cfg: DictConfig):
     values = scenario_values(cfg)
     ranges, follows = ranges_from_cfg(cfg)
     specs = specs_from_cfg(cfg, values)
-    _check(cfg, scheme, specs, ranges, values)
+    _check(cfg, scheme, specs, ranges)
     sampler, lo, hi = tu.sampler_of(ranges, follows, dtype)
     base = complete(values)
     system = loop_from_cfg(cfg, scheme)
