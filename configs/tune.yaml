@@ -19,6 +19,9 @@ dtype: float64
 plots: true
 mode: tune           # tune | evaluate (evaluate: return the training objective at the config's
                      # values, no gradient: the task function of the Optuna baseline)
+controller:          # start the observer-based controllers from a stable setting: the paper's
+  r: 1               # literal r=2, p0=10 diverges on Table II (override controller.r=2 ...)
+  p0: 2.0
 sim:
   bound: 1.0e4       # divergence bound of the held-out evaluation (as fpjax-sim)
   tail_fraction: 0.3333333333333333

@@ -13,9 +13,6 @@ defaults:
   - _self_
 
 mode: evaluate
-controller:
-  r: 1               # a stable observer order for Table II (the literal r=2, p0=10 diverges)
-  p0: 2.0
 tune:
   fresh: false       # one fixed batch: the objective is a deterministic function of the knobs
   cap: 3000.0        # the same soft cap for every trial (fpjax-tune: pass tune.cap=3000 to compare)
