@@ -9,7 +9,7 @@ defaults:
   - override controller: proposed
   - _self_
 
-T: 30.0
+T: 100.0           # slow instabilities (e.g. r = 2, p0 = 2 at 43 s) need the full horizon
 h_max: 1.0
 sweep:
   name: dp_map

@@ -4,7 +4,8 @@
 #   fpjax-sweep study=mc_table2 -m reference=sine,steps
 #   fpjax-sweep study=mc_table2 -m controller=lechappe,du,proposed reference=sine,steps
 #   fpjax-report multirun/sweep/mc_table2
-# du/proposed run at the stable r = 1, p0 = 2 (override controller.r / controller.p0).
+# du/proposed run at the documented stable r = 1, p0 = 1 (at p0 = 2 [6]'s
+# X_p3 loop grows slowly on Table II: bounded for 100 s, unbounded over 400 s) (override controller.r / controller.p0).
 defaults:
   - sweep
   - _self_
@@ -14,7 +15,7 @@ dt: 0.001
 h_max: 1.5
 controller:
   r: 1
-  p0: 2.0
+  p0: 1.0
 sweep:
   name: mc_table2
   samples: 10000

@@ -2,7 +2,7 @@
 # plant (Δa = -0.2a, Δb = +0.2b, d = 5), sine reference. One job per controller:
 #   fpjax-sweep study=mismatch -m controller=pi,fsa,lechappe,du,proposed
 #   fpjax-report multirun/sweep/mismatch        # all controllers side by side, one figure
-# The observer-based schemes (du, proposed) use the stable setting r = 1, p0 = 2 here (the seed's
+# The observer-based schemes (du, proposed) use the documented stable setting r = 1, p0 = 1 here (the seed's
 # r = 2, p0 = 10 diverges even at ĥ = h: see study=dp_map); override with controller.r=...
 defaults:
   - sweep
@@ -12,7 +12,7 @@ T: 60.0
 h_max: 3.0            # ĥ reaches 1.5 × 2 s
 controller:
   r: 1
-  p0: 2.0
+  p0: 1.0
 sweep:
   name: mismatch
   axes:
