@@ -53,7 +53,7 @@ from jax import lax
 from fpjax.delay import delay_line, split_delay
 from fpjax.nonlinear import NLPlantParams, rk4_plant
 from fpjax.observer import ObserverParams, disturbance_predictor
-from fpjax.simulate import Acc, Metrics, Result, finalize, n_steps
+from fpjax.simulate import Acc, Result, finalize, n_steps
 
 G = 9.81
 MIX_GAINS = (1.11, 5.16, 5.16, 2.34)
