@@ -6,7 +6,14 @@ leave JAX's float32 default alone). float32 runs stay possible with x64 on: pass
 """
 import os as _os
 
-import jax as _jax
+# XLA CPU's concurrency-optimised scheduler was seen to deadlock intermittently on large batched
+# programs here (all threads asleep); with it off, no hang in repeated stress runs. XLA reads
+# the flag when its backend starts, i.e. at the first computation, after this import.
+_NO_DEADLOCK = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+if "xla_cpu_enable_concurrency_optimized_scheduler" not in _os.environ.get("XLA_FLAGS", ""):
+    _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " " + _NO_DEADLOCK).strip()
+
+import jax as _jax  # noqa: E402
 
 if _os.environ.get("FPJAX_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
@@ -21,13 +28,13 @@ from fpjax.controller import PIParams, pi_controller, double_pole_gains  # noqa:
 from fpjax.closed_loop import SCHEMES, Params, closed_loop  # noqa: E402
 from fpjax.simulate import Metrics, METRIC_NAMES, simulate, batch_simulator  # noqa: E402
 from fpjax.validate import FpjaxInputError, check_params  # noqa: E402
-from fpjax import presets  # noqa: E402
+from fpjax import nonlinear, presets, uav  # noqa: E402
 
 __all__ = [
     "cast", "delay_line", "split_delay", "RefParams", "reference", "steps_reference",
     "sine_reference", "PlantParams", "lti_plant", "ObserverParams", "disturbance_predictor",
     "observer_gains", "ModelParams", "predictor", "PIParams", "pi_controller",
     "double_pole_gains", "SCHEMES", "Params", "closed_loop", "Metrics", "METRIC_NAMES",
-    "simulate", "batch_simulator", "FpjaxInputError", "check_params", "presets",
+    "simulate", "batch_simulator", "FpjaxInputError", "check_params", "presets", "nonlinear", "uav",
 ]
 __version__ = "0.1.0"

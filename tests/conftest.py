@@ -3,6 +3,10 @@ fpjax code paths (each test runs under ``jax.numpy_rank_promotion("raise")``).""
 import os
 
 os.environ.setdefault("FPJAX_X64", "1")
+if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ.get("XLA_FLAGS", ""):
+    # see fpjax/__init__.py: an intermittent XLA CPU deadlock on large batches
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_cpu_enable_concurrency_optimized_scheduler=false").strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
