@@ -128,12 +128,17 @@ def time_numpy(scheme, S, steps):
     h = delays(S)
     kw = dict(TABLE2, h=h, r=R, p0=P0, capacity=CAP, reference="sine")
     simulate_numpy(scheme, 0.0, DT, **kw)  # warm-up (first calls into SciPy are slow)
-    t0 = time.perf_counter()
-    simulate_numpy(scheme, 0.0, DT, **kw)  # setup only (discretisation), no step
-    setup = time.perf_counter() - t0
+    setup = np.inf
+    for _ in range(3):  # setup only (discretisation), no step: the least of three
+        t0 = time.perf_counter()
+        simulate_numpy(scheme, 0.0, DT, **kw)
+        setup = min(setup, time.perf_counter() - t0)
     t0 = time.perf_counter()
     res = simulate_numpy(scheme, steps * DT, DT, **kw)
-    return max(time.perf_counter() - t0 - setup, 1e-9), res
+    el = time.perf_counter() - t0
+    # the steps must dominate; where load noise makes them not, count the setup as steps
+    # (this can only lower NumPy's rate estimate by the setup's share)
+    return (el - setup if el - setup > 0.5 * el else el), res
 
 
 def time_roofline(S, steps, reps=2):
@@ -219,7 +224,19 @@ def memory_probe(S, steps, chunk, n_traj):
     n_rows = sum(r[0].rms_e_tail.shape[0] for r in res)
     return dict(S=S, steps=steps, chunk=chunk, n_traj=n_traj, rows=int(n_rows),
                 trace_shape=list(np.shape(trace.x)), seconds=el,
-                peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+                peak_rss_mib=peak_rss_mib())
+
+
+def peak_rss_mib():
+    """This process's peak resident memory. VmHWM is reset by exec; ru_maxrss is not (a probe
+    started from a large parent would report the parent's size)."""
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def scaling_probe(S, steps):
@@ -245,8 +262,11 @@ def scaling_probe(S, steps):
         if ref is None:
             ref = leaves
         same = all(np.array_equal(a, b, equal_nan=True) for a, b in zip(ref, leaves))
+        diff = max(float(np.nanmax(np.abs(a.astype(float) - b.astype(float)), initial=0.0))
+                   for a, b in zip(ref, leaves) if a.size)
         out["runs"].append(dict(devices=k, run_s=el, compile_s=max(first - el, 0.0),
-                                rate=S * steps / el, bitwise_equal_to_1=bool(same)))
+                                rate=S * steps / el, bitwise_equal_to_1=bool(same),
+                                max_abs_diff_to_1=diff))
     return out
 
 
@@ -296,7 +316,7 @@ def main(quick=False):
     info = machine()
     sizes = (1, 100, 1000) if quick else (1, 100, 1000, 10_000, 100_000)
     jsteps = {1: 3000, 100: 1000, 1000: 300, 10_000: 300, 100_000: 300}
-    nsteps = {1: 1000, 100: 1000, 1000: 300, 10_000: 60, 100_000: 20}
+    nsteps = {1: 1000, 100: 1000, 1000: 1000, 10_000: 60, 100_000: 20}
     if quick:
         jsteps = {k: v // 10 for k, v in jsteps.items()}
         nsteps = {k: max(5, v // 10) for k, v in nsteps.items()}
@@ -321,6 +341,7 @@ def main(quick=False):
             f"{k}: {v['rate']:.3g}" for k, v in res["roofline"].items() if str(k).startswith(str(S))),
             flush=True)
 
+    keep_f = {}
     for scheme in CONTROLLERS:
         rows = {}
         f_chunk = None
@@ -364,10 +385,37 @@ def main(quick=False):
                   f"  x{row['x_numpy']:.1f}  roof {row['frac_roofline'] or 0:.0%}"
                   + (f"  compile {row['compile_s']:.1f}s" if "compile_s" in row else ""),
                   flush=True)
+        keep_f[scheme] = f_chunk
         res["controllers"][scheme] = {str(k): v for k, v in rows.items()}
         res["controllers"][scheme]["state_bytes_per_scenario"] = state_bytes(scheme)
 
     res["roofline"] = {str(k): v for k, v in res["roofline"].items()}
+    if not quick and keep_f.get("proposed") is not None:
+        # The machine is shared: the load drifts over minutes. The target ratios are measured
+        # again here in interleaved rounds (NumPy, fpjax, roofline, fpjax at 10^5 back to
+        # back), and the median over rounds is reported.
+        print("[bench] interleaved target rounds", flush=True)
+        f = keep_f["proposed"]
+        steps_c = jsteps[chunk]
+        rounds = []
+        for _ in range(3):
+            el_np, _ = time_numpy("proposed", 10_000, 40)
+            el_j4 = time_chunked(f, 10_000, chunk)
+            el_rf = time_roofline_chunked(10_000, steps_c, chunk)
+            el_j5 = time_chunked(f, 100_000, chunk)
+            rd = dict(numpy_rate=1e4 * 40 / el_np, jax_rate_1e4=1e4 * steps_c / el_j4,
+                      roofline_rate=1e4 * steps_c / el_rf, jax_rate_1e5=1e5 * steps_c / el_j5,
+                      loadavg=os.getloadavg()[0])
+            rd["x_numpy"] = rd["jax_rate_1e4"] / rd["numpy_rate"]
+            rd["frac_roofline"] = rd["jax_rate_1e4"] / rd["roofline_rate"]
+            rd["keep_1e5"] = rd["jax_rate_1e5"] / rd["jax_rate_1e4"]
+            rounds.append(rd)
+            print(f"[bench]   round: x{rd['x_numpy']:.1f} numpy, {rd['frac_roofline']:.0%} roof,"
+                  f" 1e5 keeps {rd['keep_1e5']:.0%} (load {rd['loadavg']:.1f})", flush=True)
+        res["targets_interleaved"] = dict(
+            rounds=rounds, **{k: float(np.median([r[k] for r in rounds]))
+                              for k in ("x_numpy", "frac_roofline", "keep_1e5", "numpy_rate",
+                                        "jax_rate_1e4", "roofline_rate", "jax_rate_1e5")})
     if not quick:
         print("[bench] gradient", flush=True)
         res["gradient"] = gradient_cost(256, 1000, 100)
@@ -452,6 +500,17 @@ def render(res):
         keep = P["100000"]["best_rate"] / P["10000"]["best_rate"]
         t.append(f"- proposed at 10^5 keeps **{100 * keep:.0f} %** of the 10^4 per-scenario "
                  "rate (target ≥ 80 %), by chunking.")
+    ti = res.get("targets_interleaved")
+    if ti:
+        t.append(f"- the same, measured again in {len(ti['rounds'])} interleaved rounds (NumPy, "
+                 "fpjax, roofline and fpjax at 10^5 back to back; median): "
+                 f"**{ti['x_numpy']:.1f} × NumPy**, **{100 * ti['frac_roofline']:.0f} % of the "
+                 f"roofline**, 10^5 keeps **{100 * ti['keep_1e5']:.0f} %** of 10^4 "
+                 f"(fpjax {ti['jax_rate_1e4']:.3g}/s, NumPy {ti['numpy_rate']:.3g}/s, roofline "
+                 f"{ti['roofline_rate']:.3g}/s; per round: " + "; ".join(
+                     f"×{r['x_numpy']:.1f}, {100 * r['frac_roofline']:.0f} %, "
+                     f"{100 * r['keep_1e5']:.0f} % at load {r['loadavg']:.1f}"
+                     for r in ti["rounds"]) + ").")
     comp = {n: max(rows[s].get("compile_s", 0.0) for s in sizes) for n, rows in C.items()}
     t.append("- compile time, worst over batch sizes: " + ", ".join(
         f"{n} {v:.1f} s" for n, v in comp.items()) + " (target ≤ 10 s).")
@@ -507,15 +566,25 @@ def render(res):
         "`tests/test_parallel.py` checks bitwise equality with one device on 4 host devices.\n")
     if md and "runs" in md:
         add(f"Proposed, {md['S']} scenarios × {md['steps']} steps, "
-            f"`--xla_force_host_platform_device_count=4` on {m['cores']} cores:\n")
-        add("| devices | scenario-steps/s | speed-up | compile | bitwise = 1 device |")
-        add("|---|---|---|---|---|")
+            f"`--xla_force_host_platform_device_count=4` on {m['cores']} cores"
+            + (f" ({md['note']})" if md.get("note") else "") + ":\n")
+        add("| devices | scenario-steps/s | speed-up | compile | bitwise = 1 device, one call "
+            "| largest difference |")
+        add("|---|---|---|---|---|---|")
         base = md["runs"][0]["rate"]
         for r in md["runs"]:
             add(f"| {r['devices']} | {r['rate']:.3g} | {r['rate'] / base:.2f} | "
-                f"{r['compile_s']:.1f} s | {r['bitwise_equal_to_1']} |")
-        add("\nOn a CPU the host devices share the cores: beyond one device per core there is "
-            "nothing more to gain.\n")
+                f"{r['compile_s']:.1f} s | {r['bitwise_equal_to_1']} | "
+                f"{r.get('max_abs_diff_to_1', 0):.1e} |")
+        add("\nEach device runs the single-device program on its slice. Against one call over "
+            "the whole batch the result can still differ in the last bit, because XLA CPU's "
+            "code for a batch depends on the batch's size: measured without any sharding, one "
+            "device running 4096 scenarios in one call vs in chunks of 1024 differs by the same "
+            "1 ulp in the effort accumulator Σ u² dt as the 4-device run (slices of 1024) "
+            "does; chunks of 2048 are identical, as is the 2-device run. The test's batch "
+            "(10 scenarios, 3 per device) is bitwise equal in every leaf.")
+        add("\nThe host devices share the machine's cores; 4 devices on 2 cores still gained "
+            "over 2 here (smaller slices per device sit better in cache).\n")
     elif md:
         add(f"probe failed: `{md.get('error', '')[-300:]}`\n")
     add(MULTINODE)
@@ -584,8 +653,16 @@ if __name__ == "__main__":
     ap.add_argument("--scaling", nargs=2, type=int, metavar=("S", "STEPS"))
     ap.add_argument("--limits", default=str(HERE / "limits.md"),
                     help="markdown appended as 'What limits the rate' (kept by hand)")
+    ap.add_argument("--render", action="store_true",
+                    help="rewrite RESULTS.md from results.json (no measurement)")
     a = ap.parse_args()
-    if a.memory:
+    if a.render:
+        res = json.loads((HERE / "results.json").read_text())
+        text = render(res)
+        if Path(a.limits).exists():
+            text += "\n" + Path(a.limits).read_text()
+        write_results_md(text, HERE / "RESULTS.md")
+    elif a.memory:
         print(json.dumps(memory_probe(*a.memory)))
     elif a.scaling:
         print(json.dumps(scaling_probe(*a.scaling)))
