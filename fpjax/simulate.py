@@ -84,6 +84,10 @@ def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int 
              checkpoint_every: int = 0) -> Result:
     """Simulate one scenario for ``T`` seconds (``T`` and the two options are static).
 
+    ``system`` is any loop with ``dt``, ``n``, ``m``, ``discretise``, ``init``, ``step``
+    (outputs with ``x``, ``x_next``, ``u``, ``x_r``, ``x_r_delayed``) and ``freeze``; an
+    optional ``track(x)`` and ``n_out`` choose the output the metrics are computed on.
+
     Pure and unjitted: wrap it in ``jit``/``vmap`` at the top (see :func:`batch_simulator`).
     ``checkpoint_every`` groups the scan into blocks wrapped in ``jax.checkpoint``, so reverse
     mode stores one carry per block instead of one per step.
@@ -95,6 +99,9 @@ def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int 
     dtype = params.plant.x0.dtype
     t_tail = (1.0 - params.tail_fraction) * steps * dt
     bound = params.bound
+    # the metrics' output: the state itself, or what the system tracks (the UAV's position)
+    track = getattr(system, "track", None) or (lambda x: x)
+    n_out = getattr(system, "n_out", system.n)
 
     def body(carry, k):
         state, acc = carry
@@ -105,8 +112,9 @@ def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int 
         live = ~acc.diverged
         now_bad = live & bad
         state = system.freeze(state, new_state, acc.diverged | bad)
-        e = out.x - out.x_r
-        e1 = out.x - out.x_r_delayed
+        y = track(out.x)
+        e = y - out.x_r
+        e1 = y - out.x_r_delayed
         w = live.astype(dtype)
         tail = (t >= t_tail) & live
         wt = tail.astype(dtype)
@@ -117,7 +125,7 @@ def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int 
                   jnp.where(now_bad, t + dt, acc.t_diverge))
         return (state, acc), out
 
-    carry = (state0, _acc_init(system.n, system.m, dtype))
+    carry = (state0, _acc_init(n_out, system.m, dtype))
     block = record_every or checkpoint_every
     trace = None
     if block:

@@ -53,7 +53,7 @@ from jax import lax
 from fpjax.delay import delay_line, split_delay
 from fpjax.nonlinear import NLPlantParams, rk4_plant
 from fpjax.observer import ObserverParams, disturbance_predictor
-from fpjax.simulate import Acc, Result, finalize, n_steps
+from fpjax.simulate import Result, simulate
 
 G = 9.81
 MIX_GAINS = (1.11, 5.16, 5.16, 2.34)
@@ -385,6 +385,13 @@ class UAVLoop(NamedTuple):
     discretise: Callable
     init: Callable
     step: Callable
+    freeze: Callable
+    track: Callable  # the tracked output (position) of a state, for fpjax.simulate's metrics
+    n_out: int
+
+
+def _position(x):
+    return x[:3]
 
 
 def uav_loop(scheme: str, *, dt: float, capacity: int, substeps: int = 1, r: int = 2,
@@ -416,7 +423,7 @@ def uav_loop(scheme: str, *, dt: float, capacity: int, substeps: int = 1, r: int
         return UAVState(ps, cs), out
 
     return UAVLoop(scheme, N_STATE, N_INPUT, dt, capacity, substeps, r_used, discretise, init,
-                   step)
+                   step, freeze_state, _position, 3)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -442,60 +449,8 @@ def simulate_uav(system: UAVLoop, params: UAVParams, T: float, *, record_every: 
     Pure and unjitted (jit/vmap at the top). A scenario whose state leaves ``bound`` or turns
     non-finite is frozen at its last good state and marked diverged (its metrics are NaN).
     """
-    dt = system.dt
-    steps = n_steps(T, dt)
-    disc = system.discretise(params)
-    state0 = system.init(disc)
-    dtype = params.plant.x0.dtype
-    t_tail = (1.0 - params.tail_fraction) * steps * dt
-    bound = params.bound
-
-    def body(carry, k):
-        state, acc = carry
-        t = k.astype(dtype) * dt
-        new_state, out = system.step(disc, state, (k, t))
-        bad = (~jnp.all(jnp.isfinite(out.x_next)) | ~jnp.all(jnp.isfinite(out.u))
-               | jnp.any(jnp.abs(out.x_next) > bound))
-        live = ~acc.diverged
-        state = freeze_state(state, new_state, acc.diverged | bad)
-        p = out.x[:3]
-        e = p - out.x_r
-        e1 = p - out.x_r_delayed
-        w = live.astype(dtype)
-        tail = (t >= t_tail) & live
-        wt = tail.astype(dtype)
-        acc = Acc(acc.se_tail + wt * e * e, acc.se1_tail + wt * e1 * e1,
-                  jnp.where(tail, jnp.maximum(acc.max_e_tail, jnp.abs(e)), acc.max_e_tail),
-                  acc.n_tail + wt, acc.iae + w * dt * jnp.abs(e), acc.ise + w * dt * e * e,
-                  acc.effort + w * dt * out.u * out.u, acc.diverged | bad,
-                  jnp.where(live & bad, t + dt, acc.t_diverge))
-        return (state, acc), out
-
-    z3 = jnp.zeros((3,), dtype)
-    acc0 = Acc(z3, z3, z3, jnp.zeros((), dtype), z3, z3, jnp.zeros((N_INPUT,), dtype),
-               jnp.zeros((), bool), jnp.full((), jnp.inf, dtype))
-    carry = (state0, acc0)
-    block = record_every or checkpoint_every
-    trace = None
-    if block:
-        n_blocks, rest = divmod(steps, block)
-
-        def run_block(carry, k0):
-            carry, outs = lax.scan(body, carry, k0 + jnp.arange(block, dtype=jnp.int32))
-            return carry, jax.tree_util.tree_map(lambda a: a[0], outs)
-
-        if checkpoint_every:
-            run_block = jax.checkpoint(run_block)
-        carry, trace = lax.scan(run_block, carry, jnp.arange(n_blocks, dtype=jnp.int32) * block)
-        if rest:
-            carry, _ = lax.scan(body, carry, n_blocks * block + jnp.arange(rest, dtype=jnp.int32))
-        if not record_every:
-            trace = None
-    else:
-        carry, _ = lax.scan(lambda c, k: (body(c, k)[0], None), carry,
-                            jnp.arange(steps, dtype=jnp.int32))
-    state, acc = carry
-    return Result(finalize(acc), acc, trace, state)
+    return simulate(system, params, T, record_every=record_every,
+                    checkpoint_every=checkpoint_every)
 
 
 def uav_batch_simulator(system: UAVLoop, T: float, *, record_every: int = 0):
