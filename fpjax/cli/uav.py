@@ -28,6 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from fpjax import uav
 from fpjax.cli.common import capacity, dtype_of, to_plain
+from fpjax.cli.sim import _fmt
 from fpjax.observer import GAIN_RULES
 from fpjax.validate import FpjaxInputError
 
@@ -166,16 +167,6 @@ def _json_num(v):
         return bool(v) if v.ndim == 0 else v.tolist()
     out = [None if not math.isfinite(float(x)) else float(x) for x in v.ravel()]
     return out[0] if v.ndim == 0 else out
-
-
-def _fmt(v):
-    if v is None:
-        return "nan"
-    if isinstance(v, bool):
-        return str(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_fmt(x) for x in v) + "]"
-    return f"{v:.4g}"
 
 
 def run_uav_experiment(cfg: DictConfig, outdir, log=None) -> list[dict]:
