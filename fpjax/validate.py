@@ -25,6 +25,21 @@ def capacity_for(h_max: float, dt: float) -> int:
     return int(math.floor(h_max / dt + 1e-9)) + 2
 
 
+def check_delay(key: str, h, *, dt: float, capacity: int, h_max_key: str = "h_max",
+                where: str = "") -> None:
+    """A delay (or an array of them) must lie in ``[0, (capacity - 2) dt]``, what the ring
+    buffers hold; the message names the setting and the ``h_max`` that would fit."""
+    h = np.asarray(h, float)
+    h_cap = (capacity - 2) * dt
+    if np.any(h < 0):
+        raise FpjaxInputError(f"{key} = {h.min():g}{where} must be >= 0 (a delay in seconds)")
+    if np.any(h > h_cap + 1e-12):
+        raise FpjaxInputError(
+            f"{key} = {h.max():g} s{where} is beyond the delay buffer, which holds delays up "
+            f"to {h_cap:g} s at dt = {dt:g}: raise {h_max_key} to at least {h.max():g} (e.g. "
+            f"{h_max_key}={math.ceil(h.max() * 1.25 * 10) / 10:g}), or lower {key}")
+
+
 def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
                  batched: bool = False):
     """Validate a :class:`fpjax.closed_loop.Params` (one scenario, or a batch if ``batched``).
@@ -65,14 +80,7 @@ def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
             raise FpjaxInputError(f"{key} must have shape {shape} for n={n}, m={m}, got {got}")
     h_cap = (capacity - 2) * dt
     for role, h in ((names["plant.h"], pp.h), (names["controller.h"], model.h)):
-        h = np.asarray(h)
-        if np.any(h < 0):
-            raise FpjaxInputError(f"{role} must be >= 0, got {h.min()}")
-        if np.any(h > h_cap + 1e-12):
-            raise FpjaxInputError(
-                f"{role} = {h.max():g} s is beyond the delay buffer, which holds delays up to "
-                f"{h_cap:g} s at dt = {dt:g} (capacity {capacity}). Raise {names['h_max']} to at "
-                f"least {h.max():g}, or lower {role}.")
+        check_delay(role, h, dt=dt, capacity=capacity, h_max_key=names["h_max"])
     dp = params.delay_profile
     if dp != ():
         top = np.asarray(pp.h) + np.abs(np.asarray(dp.amp)) + np.abs(np.asarray(dp.jitter))
@@ -116,16 +124,8 @@ def check_scalar_values(values: dict, *, dt: float, capacity: int, where: str = 
     check_values(values, where)
     h_cap = (capacity - 2) * dt
     for key in ("plant.h", "controller.h"):
-        if key not in values:
-            continue
-        h = np.asarray(values[key], float)
-        if np.any(h < 0):
-            raise FpjaxInputError(f"{key} = {h.min():g}{where} must be >= 0 (a delay in seconds)")
-        if np.any(h > h_cap + 1e-12):
-            raise FpjaxInputError(
-                f"{key} = {h.max():g} s{where} is beyond the delay buffer, which holds delays up "
-                f"to {h_cap:g} s at dt = {dt:g}: raise h_max to at least {h.max():g} (e.g. "
-                f"h_max={math.ceil(h.max() * 1.25 * 10) / 10:g}), or lower {key}")
+        if key in values:
+            check_delay(key, values[key], dt=dt, capacity=capacity, where=where)
     if "plant.delay.amp" in values:
         top = (np.asarray(values["plant.h"], float) + np.abs(values["plant.delay.amp"])
                + np.abs(values["plant.delay.jitter"]))
