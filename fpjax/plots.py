@@ -16,6 +16,13 @@ def _until(run, t):
     return slice(0, int(np.searchsorted(t, td)))
 
 
+def _save(fig, axes, path):
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _grid(n):
     fig, axes = plt.subplots(n, 1, figsize=(9, 2.6 * n), sharex=True, squeeze=False)
     return fig, axes[:, 0]
@@ -37,10 +44,7 @@ def tracking_figure(t, runs, path, unit="r/min"):
         ax.set_title(run["title"], fontsize=10)
         ax.legend(loc="best", fontsize=8, ncol=4)
         ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, axes, path)
 
 
 def error_figure(t, runs, path, unit="r/min"):
@@ -64,10 +68,7 @@ def error_figure(t, runs, path, unit="r/min"):
         ax.set_title(run["title"], fontsize=10)
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, axes, path)
 
 
 def disturbance_figure(t, runs, path, h_of_run):
@@ -88,10 +89,7 @@ def disturbance_figure(t, runs, path, h_of_run):
         ax.set_title(run["title"], fontsize=10)
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, axes, path)
     return True
 
 
@@ -104,7 +102,4 @@ def input_figure(t, runs, path):
         ax.set_ylabel("u")
         ax.set_title(run["title"], fontsize=10)
         ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, axes, path)

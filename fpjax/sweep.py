@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fpjax.validate import FpjaxInputError
+from fpjax.validate import FpjaxInputError, check_delay
 
 GRID_KINDS = ("values", "linspace", "logspace")
 MC_KINDS = ("uniform", "normal", "truncnormal", "loguniform")
@@ -383,16 +383,8 @@ def check_delays(dsg: Design, cols: Mapping, *, dt: float, capacity: int,
     for knob in ("plant.h", "controller.h"):
         if knob not in cols:
             continue
-        h = np.asarray(cols[knob], float)
-        who = _axes_setting(dsg, knob)
-        if np.any(h < 0):
-            raise FpjaxInputError(f"{who} gives {knob} = {h.min():g} s < 0: delays must be >= 0")
-        if np.any(h > h_cap + 1e-12):
-            raise FpjaxInputError(
-                f"{who} reaches {knob} = {h.max():g} s, beyond the delay buffer, which holds "
-                f"delays up to {h_cap:g} s at dt = {dt:g}: raise {h_max_key} to at least "
-                f"{h.max():g} (e.g. {h_max_key}={math.ceil(h.max() * 10) / 10:g}) or narrow the "
-                "axis.")
+        check_delay(knob, cols[knob], dt=dt, capacity=capacity, h_max_key=h_max_key,
+                    where=f" (from {_axes_setting(dsg, knob)})")
     if "plant.delay.amp" in cols:
         top = (np.asarray(cols["plant.h"]) + np.abs(cols["plant.delay.amp"])
                + np.abs(cols["plant.delay.jitter"]))
