@@ -51,7 +51,7 @@ import jax.numpy as jnp  # noqa: E402
 
 import fpjax  # noqa: E402
 from fpjax import scenarios  # noqa: E402
-from fpjax.validate import capacity_for  # noqa: E402
+from fpjax.validate import block_for, capacity_for  # noqa: E402
 from numpy_baseline import TABLE2, simulate_numpy  # noqa: E402
 from roofline import roofline_loop  # noqa: E402
 
@@ -62,6 +62,7 @@ DT = 1e-3
 H_LO, H_HI = 0.2, 1.5
 CAP = capacity_for(H_HI, DT)
 R, P0 = 1, 1.0
+BLOCK = block_for(H_LO, DT)  # what fpjax-sweep's sim.block=auto picks for these delays (64)
 MY_SECTIONS = ("Machine", "Throughput", "Targets", "Compile time", "Memory", "Gradient",
                "Multi-device", "Multi-node", "GPU", "Core changes")
 
@@ -90,8 +91,10 @@ def jax_params(S, shift=0.0):
     return scenarios.make_batch(cols)
 
 
-def loop(scheme):
-    return fpjax.closed_loop(scheme, n=1, m=1, dt=DT, capacity=CAP, r=R)
+def loop(scheme, block=None):
+    """The benchmarked loop: delay lines in block mode (``BLOCK``) unless ``block=0``."""
+    return fpjax.closed_loop(scheme, n=1, m=1, dt=DT, capacity=CAP, r=R,
+                             block=BLOCK if block is None else block)
 
 
 def block(tree):
@@ -101,9 +104,9 @@ def block(tree):
 # ------------------------------------------------------------------------------------------
 # Measurements
 # ------------------------------------------------------------------------------------------
-def time_jax(scheme, S, steps, reps=2):
+def time_jax(scheme, S, steps, reps=2, block=None):
     """(compile_s, best run_s, first metrics) of batch_simulator at batch S."""
-    f = sm.batch_simulator(loop(scheme), steps * DT)
+    f = sm.batch_simulator(loop(scheme, block), steps * DT)
     P = jax_params(S)
     t0 = time.perf_counter()
     out = block(f(P))
@@ -168,7 +171,7 @@ def time_roofline_chunked(S, steps, chunk):
 
 
 def gradient_cost(S, steps, ckpt):
-    system = loop("proposed")
+    system = loop("proposed", block=0)  # as fpjax-tune runs it (per-step delay lines)
     P = jax_params(S)
     T = steps * DT
 
@@ -216,7 +219,8 @@ def memory_probe(S, steps, chunk, n_traj):
     P = sm.to_numpy(jax_params(S))
     t0 = time.perf_counter()
     res = sm.run_in_chunks(f, P, chunk)
-    rec = sm.batch_simulator(system, T, record_every=max(1, steps // 100))
+    # the recorded subsample on per-step delay lines (any decimation), as fpjax-sweep does
+    rec = sm.batch_simulator(loop("proposed", block=0), T, record_every=max(1, steps // 100))
     idx = np.linspace(0, S - 1, n_traj).astype(int)
     sub = jax.tree_util.tree_map(lambda x: x[idx], P)
     _, _, trace = block(rec(sub))
@@ -315,13 +319,16 @@ def main(quick=False):
     t_start = time.perf_counter()
     info = machine()
     sizes = (1, 100, 1000) if quick else (1, 100, 1000, 10_000, 100_000)
-    jsteps = {1: 3000, 100: 1000, 1000: 300, 10_000: 300, 100_000: 300}
+    # horizons long enough that the fixed cost of a call (discretisation, first touch of the
+    # freshly allocated ring buffers: ~50 ms at 10^3 scenarios) is a small share of the run
+    jsteps = {1: 3000, 100: 2000, 1000: 2000, 10_000: 2000, 100_000: 2000}
     nsteps = {1: 1000, 100: 1000, 1000: 1000, 10_000: 60, 100_000: 20}
     if quick:
         jsteps = {k: v // 10 for k, v in jsteps.items()}
         nsteps = {k: max(5, v // 10) for k, v in nsteps.items()}
     chunk = 1000
     res = {"machine": info, "config": dict(dt=DT, delays=[H_LO, H_HI], capacity=CAP, r=R, p0=P0,
+                                           block=BLOCK,
                                            reference="sine 700 + 100 sin(0.3 t)",
                                            plant="dcmotor Table II"),
            "controllers": {}, "roofline": {}}
@@ -354,6 +361,10 @@ def main(quick=False):
                            jax_rate=S * steps / run, how="direct")
                 if S == chunk:
                     f_chunk = f
+                    # the same batch on per-step delay lines (block=0): what block mode buys
+                    _, comp0, run0, _ = time_jax(scheme, S, steps, block=0)
+                    row.update(per_step_run_s=run0, per_step_rate=S * steps / run0,
+                               per_step_compile_s=comp0)
                 if S == 100:  # no recompilation across numeric values
                     block(f(jax_params(S, shift=0.05)))
                     block(f(jax_params(S, shift=0.10)))
@@ -460,17 +471,19 @@ def render(res):
     add(f"Scenario-steps per second. DC motor (Table II), dt = {cfg['dt'] * 1e3:g} ms, true = "
         f"model delay spread evenly over {cfg['delays'][0]}–{cfg['delays'][1]} s "
         f"(buffer capacity {cfg['capacity']}), {cfg['reference']}, r = {cfg['r']}, "
-        f"p0 = {cfg['p0']:g}; float64. *fpjax* is `batch_simulator` (jit ∘ vmap ∘ scan), "
-        "one call for the whole batch up to 10^4; at 10^4 and 10^5 also `run_in_chunks` with "
+        f"p0 = {cfg['p0']:g}; float64. *fpjax* is `batch_simulator` (jit ∘ vmap ∘ scan) with "
+        f"the delay lines in blocks of {cfg.get('block', 0)} steps (what `fpjax-sweep`'s "
+        "`sim.block=auto` picks for these delays; *per-step lines* is the same loop with "
+        "`block=0`, at batch 1000), one call for the whole batch up to 10^4; at 10^4 and 10^5 also `run_in_chunks` with "
         "chunks of 1000 scenarios (the batch-1000 executable, no new compile); the best of "
         "the two is used for the ratios. *NumPy* is `benchmarks/numpy_baseline.py` on the same "
         "scenarios (its discretisation time excluded). *Roofline* is `benchmarks/roofline.py` "
         "(push + tap + scalar update only) at the same batch and capacity.\n")
     sizes = list(next(iter(C.values())).keys())
     sizes = [s for s in sizes if s.isdigit()]
-    add("| controller | batch | fpjax direct | fpjax chunked | NumPy | roofline | × NumPy | "
-        "% of roofline |")
-    add("|---|---|---|---|---|---|---|---|")
+    add("| controller | batch | fpjax direct | fpjax chunked | per-step lines | NumPy | roofline "
+        "| × NumPy | % of roofline |")
+    add("|---|---|---|---|---|---|---|---|---|")
     R_ = res["roofline"]
     for name, rows in C.items():
         for s in sizes:
@@ -479,7 +492,7 @@ def render(res):
                 if any(k.split("_")[0] == s for k in R_) else None
             fr = "—" if r["frac_roofline"] is None else f"{100 * r['frac_roofline']:.0f} %"
             add(f"| {name} | {int(s):,} | {fmt(r.get('jax_rate'))} | {fmt(r.get('chunked_rate'))}"
-                f" | {fmt(r['numpy_rate'])} | {fmt(roof)} | {r['x_numpy']:.1f} | {fr} |")
+                f" | {fmt(r.get('per_step_rate'))} | {fmt(r['numpy_rate'])} | {fmt(roof)} | {r['x_numpy']:.1f} | {fr} |")
     add("")
     add("Roofline loop alone: " + "; ".join(
         f"{k.replace('_chunked', ' (chunks of 1000)')}: {v['rate']:.3g}/s"

@@ -17,6 +17,7 @@ dtype: float64       # or float32
 sim:
   bound: 1.0e4       # |x| beyond this (or non-finite) marks a scenario diverged
   tail_fraction: 0.3333333333333333
+  block: auto        # delay lines in blocks of D steps (D <= 64, every delay >= (D+1) dt); 0: per step
 
 sweep:
   name: custom       # names the output directory

@@ -18,7 +18,7 @@ from fpjax.controller import PIInputs, PIParams, pi_controller
 from fpjax.observer import ObserverParams
 from fpjax.plant import PlantParams, lti_plant
 from fpjax.predictor import ModelParams, predictor
-from fpjax.reference import RefParams, reference
+from fpjax.reference import RefParams, RefShifts, phase, reference3, rotate, shifts
 from fpjax.types import pinv_left
 
 
@@ -73,6 +73,7 @@ class Discretised(NamedTuple):
     plant: object
     pred: object
     Bp: jnp.ndarray
+    ref: RefShifts
 
 
 class LoopState(NamedTuple):
@@ -80,6 +81,7 @@ class LoopState(NamedTuple):
     pred: object
     integ: jnp.ndarray
     u_prev: jnp.ndarray
+    osc: jnp.ndarray | tuple = ()  # block mode: (sin θ, cos θ) of the reference at t_k
 
 
 class StepOut(NamedTuple):
@@ -109,6 +111,8 @@ class ClosedLoop(NamedTuple):
     init: Callable
     step: Callable
     freeze: Callable
+    block: int = 0
+    start: Callable | None = None  # block mode: start(disc, state, k0) opens a block
 
 
 def freeze_state(old: LoopState, new: LoopState, stop) -> LoopState:
@@ -120,21 +124,29 @@ def freeze_state(old: LoopState, new: LoopState, stop) -> LoopState:
     plant = new.plant._replace(x=keep(old.plant.x, new.plant.x))
     pred = tm(keep, old.pred._replace(buf=()), new.pred._replace(buf=()))._replace(
         buf=new.pred.buf)
-    return LoopState(plant, pred, keep(old.integ, new.integ), keep(old.u_prev, new.u_prev))
+    # the reference's phase is not frozen: a rotation, always finite
+    return LoopState(plant, pred, keep(old.integ, new.integ), keep(old.u_prev, new.u_prev),
+                     new.osc)
 
 
 def closed_loop(scheme: str, *, n: int, m: int, dt: float, capacity: int, r: int = 2,
                 gain_rule: str = "binomial", resync_every: int | None = None,
-                varying_delay: bool = False) -> ClosedLoop:
+                varying_delay: bool = False, block: int = 0) -> ClosedLoop:
     """Factory (structure only: scheme name, dimensions, step, delay-buffer capacity, observer
     order and gain rule). ``discretise(params)`` computes every matrix exponential once per
-    scenario; ``init(disc) -> state``; ``step(disc, state, (k, t)) -> (state, StepOut)``."""
+    scenario; ``init(disc) -> state``; ``step(disc, state, (k, t)) -> (state, StepOut)``.
+
+    ``block = D > 1`` runs both delay lines in block mode (:mod:`fpjax.delay`, the same numbers
+    bit for bit, no ring-buffer traffic inside a block): every true and model delay must then
+    be at least ``(D + 1) dt`` (checked by :func:`fpjax.validate.check_params` with ``block``);
+    :func:`fpjax.simulate.simulate` calls ``start`` at every multiple of ``D``."""
     if scheme not in SCHEMES:
         raise ValueError(f"unknown controller {scheme!r}; choose one of {sorted(SCHEMES)}")
     sch = SCHEMES[scheme]
-    plant = lti_plant(n, m, dt, capacity, varying_delay)
+    block = int(block) if int(block) > 1 else 0
+    plant = lti_plant(n, m, dt, capacity, varying_delay, block)
     pred = predictor(sch.predictor, n, m, dt, capacity, r=r, gain_rule=gain_rule,
-                     resync_every=resync_every)
+                     resync_every=resync_every, block=block)
     ctrl = pi_controller(dt, preview=sch.preview, feedforward=sch.feedforward,
                          compensate_disturbance=sch.compensate_disturbance)
     h_max = (capacity - 2) * dt
@@ -143,12 +155,13 @@ def closed_loop(scheme: str, *, n: int, m: int, dt: float, capacity: int, r: int
         pp = p.plant
         return Discretised(p, plant.discretise(pp),
                            pred.discretise(p.model, p.observer, pp.u_hist, pp.x0),
-                           pinv_left(p.model.B))
+                           pinv_left(p.model.B), shifts(p.reference, p.model.h, pp.h, dt))
 
     def init(c: Discretised) -> LoopState:
         pp = c.params.plant
+        osc = phase(c.params.reference, 0.0) if block else ()
         return LoopState(plant.init(pp), pred.init(c.pred, pp.x0, pp.u_hist),
-                         ctrl.init(n, pp.x0.dtype), pp.u_hist)
+                         ctrl.init(n, pp.x0.dtype), pp.u_hist, osc)
 
     def true_delay(p: Params, k, t):
         if not varying_delay:
@@ -163,9 +176,9 @@ def closed_loop(scheme: str, *, n: int, m: int, dt: float, capacity: int, r: int
         p = c.params
         x = s.plant.x
         pred_state, (X, P, dhat) = pred.step(c.pred, s.pred, (k, x, s.u_prev))
-        r_now, dr_now = reference(p.reference, t)
-        r_ahead, dr_ahead = reference(p.reference, t + p.model.h)
-        r_delayed, _ = reference(p.reference, t - p.plant.h)
+        # block mode carries the phase, rotated each step and re-set exactly at each block
+        (r_now, dr_now), (r_ahead, dr_ahead), r_delayed = reference3(
+            p.reference, c.ref, t, p.model.h, p.plant.h, s.osc if block else None)
         integ, u = ctrl.step((p.gains, p.model.A, c.Bp), s.integ,
                              PIInputs(X, r_now, dr_now, r_ahead, dr_ahead, dhat))
         h_k = true_delay(p, k, t)
@@ -173,7 +186,14 @@ def closed_loop(scheme: str, *, n: int, m: int, dt: float, capacity: int, r: int
         plant_state, (x_next, u_seen) = plant.step(c.plant, s.plant, plant_in)
         d1 = p.plant.dA @ x + p.plant.dB @ u_seen + p.plant.d
         out = StepOut(t, x, u, X, P, dhat, d1, r_now, r_ahead, r_delayed, h_k, x_next)
-        return LoopState(plant_state, pred_state, integ, u), out
+        osc = rotate(s.osc, c.ref) if block else ()
+        return LoopState(plant_state, pred_state, integ, u, osc), out
+
+    def start(c: Discretised, s: LoopState, k0) -> LoopState:
+        t0 = k0.astype(s.integ.dtype) * dt
+        return s._replace(plant=plant.start(c.plant, s.plant, k0),
+                          pred=pred.start(c.pred, s.pred, k0),
+                          osc=phase(c.params.reference, t0))
 
     return ClosedLoop(scheme, n, m, dt, capacity, r, varying_delay, discretise, init, step,
-                      freeze_state)
+                      freeze_state, block, start if block else None)

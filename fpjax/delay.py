@@ -6,6 +6,14 @@ under ``vmap`` the write then stays one ``dynamic_update_slice`` on a shared ind
 reads (whose lags differ per scenario) gather. Always push first, then tap: on XLA CPU a read
 followed by an unrelated write can be fused into a copy of the whole buffer every step
 (``tests/test_delay.py`` checks the compiled HLO).
+
+Block mode (``block = D > 1``, style.md's block-delay): when every lag is at least ``D``, the
+rows a block of ``D`` steps taps were all pushed before the block began. ``start(buf, k0,
+lag_max)`` (``k0`` a multiple of ``D``) then writes the previous block's ``D`` pushed rows into
+the ring as one slice and reads the scenario's window of ``D + extra`` rows as one contiguous
+slice; inside the block ``push`` and ``tap`` touch only these two small arrays. Per step, the
+ring (one page per scenario, a TLB miss each on XLA CPU at 10^3+ scenarios) is not touched at
+all. Same values as the per-step line, bit for bit (``tests/test_block.py``).
 """
 from __future__ import annotations
 
@@ -13,6 +21,16 @@ from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
 from jax import lax
+
+
+class BlockBuf(NamedTuple):
+    """State of a block-mode line: the ring, the current block's window of past rows, the
+    rows pushed in the current block, and the window's first lag (int32)."""
+
+    ring: jnp.ndarray  # (C, width), C a multiple of D
+    win: jnp.ndarray  # (D + extra, width): rows k0 - lag_max + i
+    pend: jnp.ndarray  # (D, width): rows k0 + j pushed in this block
+    lag_max: jnp.ndarray
 
 
 class DelayLine(NamedTuple):
@@ -25,17 +43,26 @@ class DelayLine(NamedTuple):
     push: Callable
     tap: Callable
     step: Callable
+    block: int = 0
+    start: Callable | None = None
+    tap_at: Callable | None = None  # block mode: tap_at(buf, k, c) = tap(buf, k, lag_max - c)
 
 
-def delay_line(capacity: int, width: int) -> DelayLine:
+def delay_line(capacity: int, width: int, block: int = 0, extra: int = 1) -> DelayLine:
     """Factory: a ring buffer of ``capacity`` slots of ``width`` values.
 
     ``tap(buf, k, lag)`` returns the row pushed at step ``k - lag`` (``lag = 0`` is the row just
     pushed at ``k``); lags must satisfy ``0 <= lag < capacity`` (checked before compiling by
     :func:`fpjax.validate.check_params`).
+
+    ``block = D > 1`` selects block mode (module doc): lags must then lie in ``[D, lag_max]``
+    with ``lag_max - lag <= extra`` for the ``lag_max`` given to ``start``, and ``start`` must
+    be called at every step ``k0`` that is a multiple of ``D`` before the block's steps.
     """
     if capacity < 1 or width < 1:
         raise ValueError(f"delay_line needs capacity >= 1 and width >= 1, got {capacity}, {width}")
+    if block > 1:
+        return _block_line(capacity, width, int(block), int(extra))
 
     def init(fill):
         fill = jnp.asarray(fill)
@@ -56,6 +83,47 @@ def delay_line(capacity: int, width: int) -> DelayLine:
         return buf, tuple(tap(buf, k, lag) for lag in lags)
 
     return DelayLine(capacity, width, init, push, tap, step)
+
+
+def _block_line(capacity: int, width: int, D: int, extra: int) -> DelayLine:
+    C = -(-capacity // D) * D  # a multiple of D: a block's rows never wrap around the ring
+
+    def init(fill):
+        fill = jnp.asarray(fill).reshape(1, width)
+        rows = lambda r: jnp.broadcast_to(fill, (r, width)).astype(fill.dtype)  # noqa: E731
+        return BlockBuf(rows(C), rows(D + extra), rows(D), jnp.zeros((), jnp.int32))
+
+    def start(b: BlockBuf, k0, lag_max):
+        # flush the previous block's rows k0-D .. k0-1 (the pending rows at k0 = 0 are the
+        # history fill, already in the ring), then read rows k0 - lag_max + i as one slice
+        slot = jnp.mod(k0 - D, C).astype(jnp.int32)
+        ring = lax.dynamic_update_slice(b.ring, b.pend, (slot, jnp.int32(0)))
+        idx = jnp.mod(k0 - lag_max + jnp.arange(D + extra, dtype=jnp.int32), C)
+        return BlockBuf(ring, jnp.take(ring, idx, axis=0), b.pend,
+                        jnp.asarray(lag_max, jnp.int32))
+
+    def push(b: BlockBuf, k, row):
+        j = jnp.mod(k, D).astype(jnp.int32)
+        pend = lax.dynamic_update_slice(b.pend, row.reshape(1, width).astype(b.pend.dtype),
+                                        (j, jnp.int32(0)))
+        return b._replace(pend=pend)
+
+    def tap(b: BlockBuf, k, lag):
+        i = (jnp.mod(k, D) + b.lag_max - lag).astype(jnp.int32)
+        return lax.dynamic_slice(b.win, (i, jnp.int32(0)), (1, width))[0]
+
+    def tap_at(b: BlockBuf, k, c: int):
+        # a static offset into the window: one index shared by the batch, a plain slice
+        # (a per-scenario lag is a gather, which XLA CPU runs element by element)
+        i = (jnp.mod(k, D) + c).astype(jnp.int32)
+        return lax.dynamic_slice(b.win, (i, jnp.int32(0)), (1, width))[0]
+
+    def step(b, inputs):
+        k, row, lags = inputs
+        b = push(b, k, row)
+        return b, tuple(tap(b, k, lag) for lag in lags)
+
+    return DelayLine(C, width, init, push, tap, step, D, start, tap_at)
 
 
 def split_delay(h, dt):

@@ -59,6 +59,7 @@ class Plant(NamedTuple):
     discretise: Callable
     init: Callable
     step: Callable
+    start: Callable | None = None
 
 
 def phi1_taylor(A, s, order: int = PHI_TAYLOR_ORDER):
@@ -78,15 +79,21 @@ def _fact(i):
     return out
 
 
-def lti_plant(n: int, m: int, dt: float, capacity: int, varying_delay: bool = False) -> Plant:
+def lti_plant(n: int, m: int, dt: float, capacity: int, varying_delay: bool = False,
+              block: int = 0) -> Plant:
     """Factory (structure only): an n-state, m-input LTI plant with an input delay line of
     ``capacity`` slots at step ``dt``. Numbers live in :class:`PlantParams`.
 
     ``step(coeffs, state, inputs)`` takes ``inputs = (k, u_k)`` (or ``(k, u_k, h_k)`` with
     ``varying_delay``) and returns ``(state, (x_next, u_delayed))`` where ``u_delayed`` is the
     input the plant saw at ``t_k`` (``u(t_k - h)``).
+
+    ``block = D > 1`` runs the delay line in block mode (:mod:`fpjax.delay`): the delay must
+    then be at least ``D`` steps and ``start(coeffs, state, k0)`` opens each block.
     """
-    line = delay_line(capacity, m)
+    if block > 1 and varying_delay:
+        raise ValueError("block mode needs a constant delay: use block=0 with varying_delay")
+    line = delay_line(capacity, m, block, extra=1)
 
     def discretise(p: PlantParams) -> PlantCoeffs:
         At, Bt = p.A + p.dA, p.B + p.dB
@@ -110,11 +117,17 @@ def lti_plant(n: int, m: int, dt: float, capacity: int, varying_delay: bool = Fa
             Ga = c.Gam @ c.Bt - Gb
         else:
             N, f, Ga, Gb = c.N, c.f, c.Ga, c.Gb
-        u_b = line.tap(ubuf, k, N)  # u_{k-N}
-        u_a = line.tap(ubuf, k, N + 1)  # u_{k-N-1}
+        if block > 1:  # the window starts at lag N + 1
+            u_b, u_a = line.tap_at(ubuf, k, 1), line.tap_at(ubuf, k, 0)
+        else:
+            u_b = line.tap(ubuf, k, N)  # u_{k-N}
+            u_a = line.tap(ubuf, k, N + 1)  # u_{k-N-1}
         x_next = c.Phi @ s.x + Ga @ u_a + Gb @ u_b + c.Gd
         u_seen = jnp.where(f > 0, u_a, u_b)  # the input at exactly t_k - h
         return PlantState(x_next, ubuf), (x_next, u_seen)
 
-    return Plant(n, m, discretise, init, step)
+    def start(c: PlantCoeffs, s: PlantState, k0) -> PlantState:
+        return s._replace(ubuf=line.start(s.ubuf, k0, c.N + 1))  # taps at lags N + 1 and N
+
+    return Plant(n, m, discretise, init, step, start if block > 1 else None)
 

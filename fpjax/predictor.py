@@ -73,14 +73,19 @@ class Predictor(NamedTuple):
     discretise: Callable
     init: Callable
     step: Callable
+    start: Callable | None = None
 
 
 def predictor(kind: str, n: int, m: int, dt: float, capacity: int, *, r: int = 2,
-              gain_rule: str = "binomial", resync_every: int | None = None) -> Predictor:
+              gain_rule: str = "binomial", resync_every: int | None = None,
+              block: int = 0) -> Predictor:
     """Factory (structure only). ``discretise(model, obs_params, u_hist, x0) -> coeffs``;
     ``init(coeffs, x0, u_hist) -> state``; ``step(coeffs, state, (k, x_k, u_{k-1}))`` returns
     ``(state, (X, P, d̂1(t_k+ĥ)))``: the prediction the controller uses, the uncorrected
-    prediction, and the disturbance prediction (zeros unless the kind predicts it)."""
+    prediction, and the disturbance prediction (zeros unless the kind predicts it).
+
+    ``block = D > 1``: block-mode ring buffer (:mod:`fpjax.delay`); the model delay must then
+    be at least ``D + 1`` steps and ``start(coeffs, state, k0)`` opens each block."""
     if kind not in KINDS:
         raise ValueError(f"unknown predictor kind {kind!r}; choose one of {KINDS}")
     uses_obs = kind in ("sanz", "du")
@@ -88,7 +93,12 @@ def predictor(kind: str, n: int, m: int, dt: float, capacity: int, *, r: int = 2
     # the fresh sum must reach N̂ <= capacity - 2 samples before it restarts
     period = max(int(resync_every or capacity), capacity)
     width = m + 2 * n
-    line = delay_line(capacity, width)
+    # the row of step k-1 is pushed at step k, so a row's ring index is the step that pushed it
+    # (lag N̂ reads step k-1-N̂'s row); the taps use lags N̂+1, N̂ and, corrected, N̂-1
+    line = delay_line(capacity, width, block, extra=2 if corrected else 1)
+
+    def tap(buf, k, lag, c: int):  # c: the lag's static offset below N̂ + 1 (block mode)
+        return line.tap_at(buf, k, c) if block > 1 else line.tap(buf, k, lag)
     obs = disturbance_predictor(n, m, r, dt, gain_rule) if uses_obs else None
 
     def discretise(model: ModelParams, op: ObserverParams, u_hist, x0) -> PredictorCoeffs:
@@ -117,8 +127,8 @@ def predictor(kind: str, n: int, m: int, dt: float, capacity: int, *, r: int = 2
         if kind == "none":
             return s, (x, x, jnp.zeros_like(x))
         v_prev = mv(c.B, u_prev) + s.dhat
-        buf = line.push(s.buf, k - 1, jnp.concatenate([u_prev, v_prev, s.P_prev]))
-        row_N = line.tap(buf, k - 1, c.N)  # the row of step k-1-N̂
+        buf = line.push(s.buf, k, jnp.concatenate([u_prev, v_prev, s.P_prev]))
+        row_N = tap(buf, k, c.N, 1)  # the row of step k-1-N̂
         v_N = row_N[m:m + n]
         S = mv(c.Gam, v_prev) + mv(c.Phi, s.S) - mv(c.Wend, v_N)
         # Re-sync without a branch: R restarts (empty sum) every `period` steps and adds one
@@ -129,17 +139,22 @@ def predictor(kind: str, n: int, m: int, dt: float, capacity: int, *, r: int = 2
         S = jnp.where(phase == c.N, R, S)
         P = mv(c.eAh, x) + S + mv(c.F, v_N)
         if uses_obs:
-            u_a = line.tap(buf, k - 1, c.N + 1)[:m]
+            u_a = tap(buf, k, c.N + 1, 0)[:m]
             Z = obs.step(c.obs, s.Z, (k, s.x_prev, x, u_a, row_N[:m]))
             dhat, _ = obs.estimate(c.obs, Z, x)
         else:
             Z, dhat = s.Z, s.dhat
         if corrected:
-            P_N = jnp.where(c.N == 0, P, line.tap(buf, k - 1, jnp.maximum(c.N - 1, 0))[m + n:])
+            P_N = jnp.where(c.N == 0, P, tap(buf, k, jnp.maximum(c.N - 1, 0), 2)[m + n:])
             P_back = (1.0 - c.f) * P_N + c.f * row_N[m + n:]
             X = P + x - P_back
         else:
             X = P
         return PredictorState(buf, S, R, Z, x, dhat, P), (X, P, dhat)
 
-    return Predictor(kind, discretise, init, step)
+    def start(c: PredictorCoeffs, s: PredictorState, k0) -> PredictorState:
+        if kind == "none":
+            return s
+        return s._replace(buf=line.start(s.buf, k0, c.N + 1))
+
+    return Predictor(kind, discretise, init, step, start if block > 1 else None)

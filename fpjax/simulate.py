@@ -80,6 +80,44 @@ def finalize(acc: Acc) -> Metrics:
                    acc.t_diverge)
 
 
+class _Packer:
+    """Carries the small leaves of a pytree (floating, at most 1-D) as one vector per dtype.
+
+    XLA CPU runs every carried leaf of the scan as its own kernel, a pass over the batch per
+    leaf and per step (the divergence freeze alone was nine); packed, the freeze is one select
+    and the metric update one pass. Pure reshaping: the numbers are the same bit for bit.
+    """
+
+    def __init__(self, tree):
+        leaves, self.treedef = jax.tree_util.tree_flatten(tree)
+        self.shapes = [jnp.shape(a) for a in leaves]
+        self.small = [i for i, a in enumerate(leaves)
+                      if jnp.ndim(a) <= 1 and jnp.issubdtype(jnp.result_type(a), jnp.floating)]
+        self.groups = {}
+        for i in self.small:
+            self.groups.setdefault(jnp.result_type(leaves[i]), []).append(i)
+
+    def pack(self, tree):
+        leaves = jax.tree_util.tree_leaves(tree)
+        vecs = tuple(jnp.concatenate([jnp.ravel(leaves[i]) for i in idx])
+                     for idx in self.groups.values())
+        rest = tuple(a for i, a in enumerate(leaves) if i not in self.small)
+        return vecs, rest
+
+    def unpack(self, packed):
+        vecs, rest = packed
+        leaves = [None] * len(self.shapes)
+        for vec, idx in zip(vecs, self.groups.values()):
+            off = 0
+            for i in idx:
+                size = int(np.prod(self.shapes[i], dtype=int))
+                leaves[i] = vec[off:off + size].reshape(self.shapes[i])
+                off += size
+        it = iter(rest)
+        leaves = [next(it) if a is None else a for a in leaves]
+        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+
+
 def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int = 0,
              checkpoint_every: int = 0) -> Result:
     """Simulate one scenario for ``T`` seconds (``T`` and the two options are static).
@@ -103,12 +141,16 @@ def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int 
     track = getattr(system, "track", None) or (lambda x: x)
     n_out = getattr(system, "n_out", system.n)
 
+    acc0 = _acc_init(n_out, system.m, dtype)
+    ps, pa = _Packer(state0), _Packer(acc0)
+
     def body(carry, k):
-        state, acc = carry
+        state, acc = ps.unpack(carry[0]), pa.unpack(carry[1])
         t = k.astype(dtype) * dt
         new_state, out = system.step(disc, state, (k, t))
         bad = (~jnp.all(jnp.isfinite(out.x_next)) | ~jnp.all(jnp.isfinite(out.u))
                | jnp.any(jnp.abs(out.x_next) > bound))
+
         live = ~acc.diverged
         now_bad = live & bad
         state = system.freeze(state, new_state, acc.diverged | bad)
@@ -123,31 +165,60 @@ def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int 
                   acc.n_tail + wt, acc.iae + w * dt * jnp.abs(e), acc.ise + w * dt * e * e,
                   acc.effort + w * dt * out.u * out.u, acc.diverged | bad,
                   jnp.where(now_bad, t + dt, acc.t_diverge))
-        return (state, acc), out
+        return (ps.pack(state), pa.pack(acc)), out
 
-    carry = (state0, _acc_init(n_out, system.m, dtype))
+    carry = (ps.pack(state0), pa.pack(acc0))
+    D = int(getattr(system, "block", 0) or 0)
     block = record_every or checkpoint_every
+    if D and block % D:
+        raise ValueError(f"record_every / checkpoint_every = {block} must be a multiple of the "
+                         f"loop's delay block ({D} steps): change one of them")
+    first = lambda outs: jax.tree_util.tree_map(lambda a: a[0], outs)  # noqa: E731
+    quiet = lambda c, k: (body(c, k)[0], None)  # noqa: E731
+
+    def run_steps(carry, k0, count: int, want_first: bool):
+        """``count`` (static) steps from step ``k0``; the first step's outputs if asked."""
+        ks = lambda a, c: a + jnp.arange(c, dtype=jnp.int32)  # noqa: E731
+        if not D:
+            if want_first:
+                carry, outs = lax.scan(body, carry, ks(k0, count))
+                return carry, first(outs)
+            return lax.scan(quiet, carry, ks(k0, count))[0], None
+
+        def opened(carry, kb):
+            return (ps.pack(system.start(disc, ps.unpack(carry[0]), kb)), carry[1])
+
+        def d_block(carry, kb):  # one delay block: open it, then D steps with no ring traffic
+            carry = opened(carry, kb)
+            if want_first:
+                carry, out0 = body(carry, kb)
+                return lax.scan(quiet, carry, ks(kb + 1, D - 1))[0], out0
+            return lax.scan(quiet, carry, ks(kb, D))[0], None
+
+        nb, rest = divmod(count, D)
+        outs = None
+        if nb:
+            carry, outs = lax.scan(d_block, carry, k0 + jnp.arange(nb, dtype=jnp.int32) * D)
+        if rest:
+            carry = lax.scan(quiet, opened(carry, k0 + nb * D), ks(k0 + nb * D, rest))[0]
+        return carry, (first(outs) if want_first else None)
+
     trace = None
     if block:
         n_blocks, rest = divmod(steps, block)
 
         def run_block(carry, k0):
-            carry, outs = lax.scan(body, carry, k0 + jnp.arange(block, dtype=jnp.int32))
-            return carry, jax.tree_util.tree_map(lambda a: a[0], outs)
+            return run_steps(carry, k0, block, bool(record_every))
 
         if checkpoint_every:
             run_block = jax.checkpoint(run_block)
         carry, trace = lax.scan(run_block, carry,
                                 jnp.arange(n_blocks, dtype=jnp.int32) * block)
         if rest:
-            carry, _ = lax.scan(body, carry,
-                                n_blocks * block + jnp.arange(rest, dtype=jnp.int32))
-        if not record_every:
-            trace = None
+            carry, _ = run_steps(carry, jnp.int32(n_blocks * block), rest, False)
     else:
-        carry, _ = lax.scan(lambda c, k: (body(c, k)[0], None), carry,
-                            jnp.arange(steps, dtype=jnp.int32))
-    state, acc = carry
+        carry, _ = run_steps(carry, jnp.int32(0), steps, False)
+    state, acc = ps.unpack(carry[0]), pa.unpack(carry[1])
     return Result(finalize(acc), acc, trace, state)
 
 

@@ -25,6 +25,33 @@ def capacity_for(h_max: float, dt: float) -> int:
     return int(math.floor(h_max / dt + 1e-9)) + 2
 
 
+BLOCK_MAX = 64  # longer blocks measured no faster (benchmarks/RESULTS.md, Core changes)
+
+
+def block_for(h_min: float, dt: float, cap: int = BLOCK_MAX) -> int:
+    """The delay block (:mod:`fpjax.delay`) for a batch whose shortest true or model delay is
+    ``h_min``: the largest ``D <= cap`` with ``(D + 1) dt <= h_min``; 0 (per-step delay lines)
+    when that is below 2 steps."""
+    if not math.isfinite(float(h_min)):
+        return 0
+    D = min(int(cap), int(math.floor(float(h_min) / float(dt) + 1e-9)) - 1)
+    return D if D >= 2 else 0
+
+
+def check_block(block: int, h, *, dt: float, key: str = "plant.h",
+                block_key: str = "sim.block") -> None:
+    """Block mode needs every delay to be at least ``(block + 1) dt``."""
+    if not block:
+        return
+    h_min = float(np.min(np.asarray(h, float)))
+    if h_min + 1e-12 < (block + 1) * dt:
+        fit = block_for(h_min, dt)
+        raise FpjaxInputError(
+            f"{block_key}={block} needs every delay >= (block + 1) dt = {(block + 1) * dt:g} s, "
+            f"but {key} = {h_min:g} s: set {block_key}={fit} (or {block_key}=auto, or 0 for "
+            "per-step delay lines)")
+
+
 def check_delay(key: str, h, *, dt: float, capacity: int, h_max_key: str = "h_max",
                 where: str = "") -> None:
     """A delay (or an array of them) must lie in ``[0, (capacity - 2) dt]``, what the ring
@@ -41,12 +68,13 @@ def check_delay(key: str, h, *, dt: float, capacity: int, h_max_key: str = "h_ma
 
 
 def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
-                 batched: bool = False):
+                 batched: bool = False, block: int = 0):
     """Validate a :class:`fpjax.closed_loop.Params` (one scenario, or a batch if ``batched``).
 
     Checks: every leaf finite; shapes consistent (A (n,n), B (n,m), ...); true and model
-    delays within ``[0, (capacity-2) dt]``; observer pole, divergence bound, tail fraction
-    sensible. ``names`` maps a role to the config key a user sets (for the messages).
+    delays within ``[0, (capacity-2) dt]`` (and at least ``(block + 1) dt`` for a loop in
+    block mode); observer pole, divergence bound, tail fraction sensible. ``names`` maps a
+    role to the config key a user sets (for the messages).
     """
     names = {"plant.h": "plant.h", "controller.h": "controller.h", "h_max": "h_max",
              **(names or {})}
@@ -81,6 +109,7 @@ def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
     h_cap = (capacity - 2) * dt
     for role, h in ((names["plant.h"], pp.h), (names["controller.h"], model.h)):
         check_delay(role, h, dt=dt, capacity=capacity, h_max_key=names["h_max"])
+        check_block(block, h, dt=dt, key=role)
     dp = params.delay_profile
     if dp != ():
         top = np.asarray(pp.h) + np.abs(np.asarray(dp.amp)) + np.abs(np.asarray(dp.jitter))

@@ -273,7 +273,9 @@ def test_divergence_is_flagged_frozen_and_isolated():
     assert np.all(np.isfinite(np.asarray(acc.ise)))
     assert np.isnan(float(met.rms_e_tail[0, 0]))
     alone = jax.jit(lambda p: simulate(sys, p, T).metrics)(good)
-    np.testing.assert_array_equal(np.asarray(met.ise)[1], np.asarray(alone.ise))
+    # isolated: the diverged neighbour leaks nothing (a batched and an unbatched program may
+    # contract multiply-adds differently in XLA, so round-off, not bits)
+    np.testing.assert_allclose(np.asarray(met.ise)[1], np.asarray(alone.ise), rtol=1e-13)
 
 
 def test_float32_runs_in_float32_and_agrees_with_float64():

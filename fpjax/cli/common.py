@@ -11,6 +11,7 @@ import sys
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from fpjax.closed_loop import SCHEMES, closed_loop
@@ -65,11 +66,42 @@ def capacity(cfg: DictConfig) -> int:
     return capacity_for(float(cfg.h_max), float(cfg.dt))
 
 
-def loop_from_cfg(cfg: DictConfig, scheme: str, controller: DictConfig | None = None):
-    """The closed-loop structure for ``scheme`` (a name in :data:`fpjax.SCHEMES`)."""
+def loop_from_cfg(cfg: DictConfig, scheme: str, controller: DictConfig | None = None,
+                  block: int = 0):
+    """The closed-loop structure for ``scheme`` (a name in :data:`fpjax.SCHEMES`);
+    ``block > 1``: delay lines in block mode (see :func:`resolve_block`)."""
     ct = cfg.controller if controller is None else controller
     return closed_loop(scheme, n=1, m=1, dt=float(cfg.dt), capacity=capacity(cfg), r=int(ct.r),
-                       gain_rule=str(ct.gain_rule), varying_delay=varying_delay(cfg))
+                       gain_rule=str(ct.gain_rule), varying_delay=varying_delay(cfg),
+                       block=int(block))
+
+
+def resolve_block(cfg: DictConfig, columns: dict) -> int:
+    """``sim.block`` for a batch: ``auto`` (the default) picks the longest block the batch's
+    shortest true or model delay allows (:func:`fpjax.validate.block_for`), 0 with a
+    time-varying delay; an integer is checked against the delays before compiling."""
+    from fpjax.validate import block_for, check_block
+
+    raw = cfg.get("sim", {}).get("block", "auto")
+    dt = float(cfg.dt)
+    hs = {k: columns[k] for k in ("plant.h", "controller.h") if k in columns}
+    if str(raw) == "auto":
+        if varying_delay(cfg) or not hs:
+            return 0
+        return block_for(min(float(np.min(v)) for v in hs.values()), dt)
+    try:
+        block = int(raw)
+    except (TypeError, ValueError):
+        raise FpjaxInputError(f"sim.block={raw!r} must be auto or an integer >= 0") from None
+    if block < 0:
+        raise FpjaxInputError(f"sim.block={block} must be auto or an integer >= 0")
+    if block > 1 and varying_delay(cfg):
+        raise FpjaxInputError("sim.block needs a constant delay: set sim.block=0 (or auto) "
+                              "with plant.delay.varying=true")
+    if hs and block > 1:  # name the shortest delay, whose block the message suggests
+        key = min(hs, key=lambda k: float(np.min(hs[k])))
+        check_block(block, hs[key], dt=dt, key=key)
+    return block if block > 1 else 0
 
 
 def dtype_of(cfg: DictConfig):
@@ -138,6 +170,7 @@ def to_plain(cfg: Any):
 #   complete(values, cfg) -> dict               defaults filled; unknown knobs -> KeyError
 #   make_params(values, dtype) -> Params        pure jnp (vmappable over (S,) columns)
 #   system(cfg, scheme, controller=None)        structure (closed loop) for one scheme
+#     (optional keyword block=D: delay lines in block mode, see resolve_block)
 #   simulate(system, params, T, record_every=0, checkpoint_every=0) -> fpjax.simulate.Result
 #   schemes: tuple[str, ...]                    controller names this kind supports
 #   check(cfg, schemes) -> None                 raises FpjaxInputError
@@ -168,8 +201,8 @@ class ScalarKind:
         from fpjax.scenarios import make_params
         return make_params(values, dtype)
 
-    def system(self, cfg, scheme, controller=None):
-        return loop_from_cfg(cfg, scheme, controller)
+    def system(self, cfg, scheme, controller=None, block=0):
+        return loop_from_cfg(cfg, scheme, controller, block)
 
     def simulate(self, system, params, T, record_every=0, checkpoint_every=0):
         from fpjax.simulate import simulate

@@ -31,7 +31,8 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from fpjax.cli.common import capacity, dtype_of, fail, plant_kind, to_plain, varying_delay
+from fpjax.cli.common import (capacity, dtype_of, fail, plant_kind, resolve_block, to_plain,
+                              varying_delay)
 from fpjax.cli.paths import config_dir, sweeps_dir
 from fpjax.validate import FpjaxInputError
 
@@ -123,6 +124,8 @@ def plan(cfg: DictConfig) -> dict:
         from fpjax.validate import check_params
 
         check_params(params, dt=dt, capacity=cap, batched=True)
+    # delay lines in block mode where every delay allows it (same rows to round-off, faster)
+    block = resolve_block(cfg, cols) if kind.name == "scalar" else 0
     rep = cfg.get("report", None) or {}
     outs = tuple(getattr(kind, "output_names", ("x",)))
     metric_cols = [m for m in _METRICS if m in ("t_diverge", "effort")] + [
@@ -149,6 +152,7 @@ def plan(cfg: DictConfig) -> dict:
     ident["sweep"]["axes"] = [[a.name, a.kind, list(a.args)] for a in axes]
     return {"kind": kind, "scheme": scheme, "design": dsg, "columns": cols, "T": T, "dt": dt,
             "dtype": dtype, "chunk": chunk, "resolved": resolved, "devices": _devices(cfg),
+            "block": block,
             "fingerprint": sw.fingerprint(ident)}
 
 
@@ -316,7 +320,9 @@ def execute(cfg: DictConfig, out: Path, log=_log) -> dict:
     steps = int(round(p["T"] / p["dt"]))
     log(f"fpjax-sweep: {p['scheme']}: {dsg.n} scenarios × {steps} steps in chunks of {chunk} "
         f"on {n_dev} device(s) -> {out}")
-    system = kind.system(cfg, p["scheme"])
+    system = kind.system(cfg, p["scheme"], **({"block": p["block"]} if p["block"] else {}))
+    if p["block"]:
+        log(f"fpjax-sweep: delay lines in blocks of {p['block']} steps (sim.block)")
     fn = _batch_fn(kind, system, p["T"], p["dtype"], n_dev=n_dev)
     timing = {}
 
@@ -356,7 +362,8 @@ def execute(cfg: DictConfig, out: Path, log=_log) -> dict:
     sw.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     n_traj = int(rep.get("trajectories", 64) or 0)
     if n_traj > 0:
-        _trajectories(cfg, p, table, out, n_traj, rep, system, log)
+        # per-step delay lines: any record_every (block mode records at block multiples only)
+        _trajectories(cfg, p, table, out, n_traj, rep, kind.system(cfg, p["scheme"]), log)
     if rep.get("enabled", True):
         from fpjax import report
 
