@@ -104,9 +104,10 @@ def block(tree):
 # ------------------------------------------------------------------------------------------
 # Measurements
 # ------------------------------------------------------------------------------------------
-def time_jax(scheme, S, steps, reps=2, block=None):
-    """(compile_s, best run_s, first metrics) of batch_simulator at batch S."""
-    f = sm.batch_simulator(loop(scheme, block), steps * DT)
+def time_jax(scheme, S, steps, reps=2, lines=None):
+    """(compile_s, best run_s, first metrics) of batch_simulator at batch S; ``lines=0``: the
+    loop on per-step delay lines."""
+    f = sm.batch_simulator(loop(scheme, lines), steps * DT)
     P = jax_params(S)
     t0 = time.perf_counter()
     out = block(f(P))
@@ -362,7 +363,7 @@ def main(quick=False):
                 if S == chunk:
                     f_chunk = f
                     # the same batch on per-step delay lines (block=0): what block mode buys
-                    _, comp0, run0, _ = time_jax(scheme, S, steps, block=0)
+                    _, comp0, run0, _ = time_jax(scheme, S, steps, lines=0)
                     row.update(per_step_run_s=run0, per_step_rate=S * steps / run0,
                                per_step_compile_s=comp0)
                 if S == 100:  # no recompilation across numeric values
