@@ -352,7 +352,7 @@ def main(quick=False):
     keep_f = {}
     for scheme in CONTROLLERS:
         rows = {}
-        f_chunk = None
+        f_chunk = f_big = None
         for S in sizes:
             steps = jsteps[S]
             row = {}
@@ -371,12 +371,17 @@ def main(quick=False):
                     block(f(jax_params(S, shift=0.10)))
                     row["cache_size_after_3_value_sets"] = int(f._cache_size())
                     jm = np.asarray(out[0].iae)[:, 0]
+            if S == 10_000:
+                f_big = f
             if S >= 10_000 and f_chunk is not None:
-                # the chunked path reuses the batch-1000 executable with the same horizon
-                steps_c = jsteps[chunk]
-                el = time_chunked(f_chunk, S, chunk)
+                # the chunked path reuses a compiled executable with the same horizon: at 10^4
+                # the batch-1000 one; at 10^5 the batch-10^4 one (block-mode kernels are big
+                # enough at 10^4 that their fixed cost per launch no longer shows)
+                cf, cs = (f_chunk, chunk) if S == 10_000 else (f_big, 10_000)
+                steps_c = jsteps[cs]
+                el = time_chunked(cf, S, cs)
                 row.update(chunked_steps=steps_c, chunked_run_s=el,
-                           chunked_rate=S * steps_c / el, chunk=chunk)
+                           chunked_rate=S * steps_c / el, chunk=cs)
             ns = nsteps[S]
             el, nres = time_numpy(scheme, S, ns)
             row.update(numpy_steps=ns, numpy_run_s=el, numpy_rate=S * ns / el)
@@ -397,25 +402,25 @@ def main(quick=False):
                   f"  x{row['x_numpy']:.1f}  roof {row['frac_roofline'] or 0:.0%}"
                   + (f"  compile {row['compile_s']:.1f}s" if "compile_s" in row else ""),
                   flush=True)
-        keep_f[scheme] = f_chunk
+        keep_f[scheme] = (f_chunk, f_big)
         res["controllers"][scheme] = {str(k): v for k, v in rows.items()}
         res["controllers"][scheme]["state_bytes_per_scenario"] = state_bytes(scheme)
 
     res["roofline"] = {str(k): v for k, v in res["roofline"].items()}
-    if not quick and keep_f.get("proposed") is not None:
+    if not quick and keep_f.get("proposed", (None, None))[1] is not None:
         # The machine is shared: the load drifts over minutes. The target ratios are measured
         # again here in interleaved rounds (NumPy, fpjax, roofline, fpjax at 10^5 back to
         # back), and the median over rounds is reported.
         print("[bench] interleaved target rounds", flush=True)
-        f = keep_f["proposed"]
-        steps_c = jsteps[chunk]
+        f_big = keep_f["proposed"][1]
+        steps_c = jsteps[10_000]
         rounds = []
         for _ in range(3):
-            el_np, _ = time_numpy("proposed", 10_000, 40)
-            el_j4 = time_chunked(f, 10_000, chunk)
+            el_np, _ = time_numpy("proposed", 10_000, 200)
+            el_j4 = time_chunked(f_big, 10_000, 10_000)
             el_rf = time_roofline_chunked(10_000, steps_c, chunk)
-            el_j5 = time_chunked(f, 100_000, chunk)
-            rd = dict(numpy_rate=1e4 * 40 / el_np, jax_rate_1e4=1e4 * steps_c / el_j4,
+            el_j5 = time_chunked(f_big, 100_000, 10_000)
+            rd = dict(numpy_rate=1e4 * 200 / el_np, jax_rate_1e4=1e4 * steps_c / el_j4,
                       roofline_rate=1e4 * steps_c / el_rf, jax_rate_1e5=1e5 * steps_c / el_j5,
                       loadavg=os.getloadavg()[0])
             rd["x_numpy"] = rd["jax_rate_1e4"] / rd["numpy_rate"]
@@ -432,10 +437,10 @@ def main(quick=False):
         print("[bench] gradient", flush=True)
         res["gradient"] = gradient_cost(256, 1000, 100)
         print("[bench] memory probes", flush=True)
-        res["memory"] = [run_probe(["--memory", "100000", str(s), "1000", "64"])
+        res["memory"] = [run_probe(["--memory", "100000", str(s), "10000", "64"])
                          for s in (100, 400)]
         print("[bench] multi-device probe", flush=True)
-        res["multi_device"] = run_probe(["--scaling", "4096", "300"], device_count=4)
+        res["multi_device"] = run_probe(["--scaling", "4096", "2000"], device_count=4)
     info["loadavg_end"] = os.getloadavg()
     res["total_s"] = time.perf_counter() - t_start
     return res
@@ -475,9 +480,10 @@ def render(res):
         f"p0 = {cfg['p0']:g}; float64. *fpjax* is `batch_simulator` (jit ∘ vmap ∘ scan) with "
         f"the delay lines in blocks of {cfg.get('block', 0)} steps (what `fpjax-sweep`'s "
         "`sim.block=auto` picks for these delays; *per-step lines* is the same loop with "
-        "`block=0`, at batch 1000), one call for the whole batch up to 10^4; at 10^4 and 10^5 also `run_in_chunks` with "
-        "chunks of 1000 scenarios (the batch-1000 executable, no new compile); the best of "
-        "the two is used for the ratios. *NumPy* is `benchmarks/numpy_baseline.py` on the same "
+        "`block=0`, at batch 1000), one call for the whole batch up to 10^4; `run_in_chunks` "
+        "at 10^4 in chunks of 1000 (the batch-1000 executable) and at 10^5 in chunks of 10^4 "
+        "(the batch-10^4 executable; no new compile); the best of direct and chunked is used "
+        "for the ratios. *NumPy* is `benchmarks/numpy_baseline.py` on the same "
         "scenarios (its discretisation time excluded). *Roofline* is `benchmarks/roofline.py` "
         "(push + tap + scalar update only) at the same batch and capacity.\n")
     sizes = list(next(iter(C.values())).keys())
@@ -517,7 +523,8 @@ def render(res):
     ti = res.get("targets_interleaved")
     if ti:
         t.append(f"- the same, measured again in {len(ti['rounds'])} interleaved rounds (NumPy, "
-                 "fpjax, roofline and fpjax at 10^5 back to back; median): "
+                 "fpjax at 10^4 in one call, roofline, fpjax at 10^5 in chunks of 10^4, back to back; "
+                 "median): "
                  f"**{ti['x_numpy']:.1f} × NumPy**, **{100 * ti['frac_roofline']:.0f} % of the "
                  f"roofline**, 10^5 keeps **{100 * ti['keep_1e5']:.0f} %** of 10^4 "
                  f"(fpjax {ti['jax_rate_1e4']:.3g}/s, NumPy {ti['numpy_rate']:.3g}/s, roofline "
