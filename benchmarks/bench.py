@@ -327,12 +327,14 @@ def main(quick=False):
     if quick:
         jsteps = {k: v // 10 for k, v in jsteps.items()}
         nsteps = {k: max(5, v // 10) for k, v in nsteps.items()}
-    chunk = 1000
+    # chunks small enough that a block's window and pending rows (~4 KiB per scenario) sit in
+    # one core's L2 (2 MiB here): their rate does not depend on what shares the L3
+    chunk = 256
     res = {"machine": info, "config": dict(dt=DT, delays=[H_LO, H_HI], capacity=CAP, r=R, p0=P0,
                                            block=BLOCK,
                                            reference="sine 700 + 100 sin(0.3 t)",
                                            plant="dcmotor Table II"),
-           "controllers": {}, "roofline": {}}
+           "controllers": {}, "roofline": {}, "chunk": chunk}
 
     print(f"[bench] {info['cpu']} x{info['cores']}  load {info['loadavg_start']}", flush=True)
     for S in sizes:
@@ -352,7 +354,7 @@ def main(quick=False):
     keep_f = {}
     for scheme in CONTROLLERS:
         rows = {}
-        f_chunk = f_big = None
+        f_chunk = None
         for S in sizes:
             steps = jsteps[S]
             row = {}
@@ -360,8 +362,7 @@ def main(quick=False):
                 f, comp, run, out = time_jax(scheme, S, steps)
                 row.update(jax_steps=steps, compile_s=comp, jax_run_s=run,
                            jax_rate=S * steps / run, how="direct")
-                if S == chunk:
-                    f_chunk = f
+                if S == 1000:
                     # the same batch on per-step delay lines (block=0): what block mode buys
                     _, comp0, run0, _ = time_jax(scheme, S, steps, lines=0)
                     row.update(per_step_run_s=run0, per_step_rate=S * steps / run0,
@@ -371,17 +372,16 @@ def main(quick=False):
                     block(f(jax_params(S, shift=0.10)))
                     row["cache_size_after_3_value_sets"] = int(f._cache_size())
                     jm = np.asarray(out[0].iae)[:, 0]
-            if S == 10_000:
-                f_big = f
-            if S >= 10_000 and f_chunk is not None:
-                # the chunked path reuses a compiled executable with the same horizon: at 10^4
-                # the batch-1000 one; at 10^5 the batch-10^4 one (block-mode kernels are big
-                # enough at 10^4 that their fixed cost per launch no longer shows)
-                cf, cs = (f_chunk, chunk) if S == 10_000 else (f_big, 10_000)
-                steps_c = jsteps[cs]
-                el = time_chunked(cf, S, cs)
+            if S >= 10_000:
+                # one executable for batch `chunk` (compiled here, outside the timing), reused
+                # for every chunk of 10^4 and 10^5 scenarios; same horizon as the direct runs
+                steps_c = jsteps[10_000]
+                if f_chunk is None:
+                    f_chunk = sm.batch_simulator(loop(scheme), steps_c * DT)
+                    block(f_chunk(jax_params(chunk)))
+                el = time_chunked(f_chunk, S, chunk)
                 row.update(chunked_steps=steps_c, chunked_run_s=el,
-                           chunked_rate=S * steps_c / el, chunk=cs)
+                           chunked_rate=S * steps_c / el, chunk=chunk)
             ns = nsteps[S]
             el, nres = time_numpy(scheme, S, ns)
             row.update(numpy_steps=ns, numpy_run_s=el, numpy_rate=S * ns / el)
@@ -402,24 +402,24 @@ def main(quick=False):
                   f"  x{row['x_numpy']:.1f}  roof {row['frac_roofline'] or 0:.0%}"
                   + (f"  compile {row['compile_s']:.1f}s" if "compile_s" in row else ""),
                   flush=True)
-        keep_f[scheme] = (f_chunk, f_big)
+        keep_f[scheme] = f_chunk
         res["controllers"][scheme] = {str(k): v for k, v in rows.items()}
         res["controllers"][scheme]["state_bytes_per_scenario"] = state_bytes(scheme)
 
     res["roofline"] = {str(k): v for k, v in res["roofline"].items()}
-    if not quick and keep_f.get("proposed", (None, None))[1] is not None:
+    if not quick and keep_f.get("proposed") is not None:
         # The machine is shared: the load drifts over minutes. The target ratios are measured
         # again here in interleaved rounds (NumPy, fpjax, roofline, fpjax at 10^5 back to
         # back), and the median over rounds is reported.
         print("[bench] interleaved target rounds", flush=True)
-        f_big = keep_f["proposed"][1]
+        f = keep_f["proposed"]
         steps_c = jsteps[10_000]
         rounds = []
         for _ in range(3):
             el_np, _ = time_numpy("proposed", 10_000, 200)
-            el_j4 = time_chunked(f_big, 10_000, 10_000)
+            el_j4 = time_chunked(f, 10_000, chunk)
             el_rf = time_roofline_chunked(10_000, steps_c, chunk)
-            el_j5 = time_chunked(f_big, 100_000, 10_000)
+            el_j5 = time_chunked(f, 100_000, chunk)
             rd = dict(numpy_rate=1e4 * 200 / el_np, jax_rate_1e4=1e4 * steps_c / el_j4,
                       roofline_rate=1e4 * steps_c / el_rf, jax_rate_1e5=1e5 * steps_c / el_j5,
                       loadavg=os.getloadavg()[0])
@@ -437,7 +437,7 @@ def main(quick=False):
         print("[bench] gradient", flush=True)
         res["gradient"] = gradient_cost(256, 1000, 100)
         print("[bench] memory probes", flush=True)
-        res["memory"] = [run_probe(["--memory", "100000", str(s), "10000", "64"])
+        res["memory"] = [run_probe(["--memory", "100000", str(s), "256", "64"])
                          for s in (100, 400)]
         print("[bench] multi-device probe", flush=True)
         res["multi_device"] = run_probe(["--scaling", "4096", "2000"], device_count=4)
@@ -481,9 +481,8 @@ def render(res):
         f"the delay lines in blocks of {cfg.get('block', 0)} steps (what `fpjax-sweep`'s "
         "`sim.block=auto` picks for these delays; *per-step lines* is the same loop with "
         "`block=0`, at batch 1000), one call for the whole batch up to 10^4; `run_in_chunks` "
-        "at 10^4 in chunks of 1000 (the batch-1000 executable) and at 10^5 in chunks of 10^4 "
-        "(the batch-10^4 executable; no new compile); the best of direct and chunked is used "
-        "for the ratios. *NumPy* is `benchmarks/numpy_baseline.py` on the same "
+        f"at 10^4 and 10^5 in chunks of {res.get('chunk', 256)} (one executable, no new "
+        "compile); the best of direct and chunked is used for the ratios. *NumPy* is `benchmarks/numpy_baseline.py` on the same "
         "scenarios (its discretisation time excluded). *Roofline* is `benchmarks/roofline.py` "
         "(push + tap + scalar update only) at the same batch and capacity.\n")
     sizes = list(next(iter(C.values())).keys())
@@ -501,8 +500,9 @@ def render(res):
             add(f"| {name} | {int(s):,} | {fmt(r.get('jax_rate'))} | {fmt(r.get('chunked_rate'))}"
                 f" | {fmt(r.get('per_step_rate'))} | {fmt(r['numpy_rate'])} | {fmt(roof)} | {r['x_numpy']:.1f} | {fr} |")
     add("")
+    chunk_note = f" (chunks of {res.get('chunk', 256)})"
     add("Roofline loop alone: " + "; ".join(
-        f"{k.replace('_chunked', ' (chunks of 1000)')}: {v['rate']:.3g}/s"
+        f"{k.replace('_chunked', chunk_note)}: {v['rate']:.3g}/s"
         for k, v in R_.items()) + ".\n")
     add("Cross-check at batch 100, same horizon on both engines: largest relative difference "
         "of IAE between fpjax and the NumPy loop: " + ", ".join(
@@ -523,8 +523,7 @@ def render(res):
     ti = res.get("targets_interleaved")
     if ti:
         t.append(f"- the same, measured again in {len(ti['rounds'])} interleaved rounds (NumPy, "
-                 "fpjax at 10^4 in one call, roofline, fpjax at 10^5 in chunks of 10^4, back to back; "
-                 "median): "
+                 "fpjax at 10^4, roofline, fpjax at 10^5, all in chunks, back to back; median): "
                  f"**{ti['x_numpy']:.1f} × NumPy**, **{100 * ti['frac_roofline']:.0f} % of the "
                  f"roofline**, 10^5 keeps **{100 * ti['keep_1e5']:.0f} %** of 10^4 "
                  f"(fpjax {ti['jax_rate_1e4']:.3g}/s, NumPy {ti['numpy_rate']:.3g}/s, roofline "

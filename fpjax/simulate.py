@@ -83,9 +83,10 @@ def finalize(acc: Acc) -> Metrics:
 class _Packer:
     """Carries the small leaves of a pytree (floating, at most 1-D) as one vector per dtype.
 
-    XLA CPU runs every carried leaf of the scan as its own kernel, a pass over the batch per
-    leaf and per step (the divergence freeze alone was nine); packed, the freeze is one select
-    and the metric update one pass. Pure reshaping: the numbers are the same bit for bit.
+    XLA CPU computes every carried leaf of the scan in a kernel of its own, one pass over the
+    batch per leaf and step; packed, the seven metric accumulators are updated by one kernel
+    (the freeze's selects stay one per state leaf: XLA writes the parts of a concatenation in
+    place). Measured 1.1-1.2 × on the block-mode proposed loop. Pure reshaping: same numbers.
     """
 
     def __init__(self, tree):
@@ -150,7 +151,6 @@ def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int 
         new_state, out = system.step(disc, state, (k, t))
         bad = (~jnp.all(jnp.isfinite(out.x_next)) | ~jnp.all(jnp.isfinite(out.u))
                | jnp.any(jnp.abs(out.x_next) > bound))
-
         live = ~acc.diverged
         now_bad = live & bad
         state = system.freeze(state, new_state, acc.diverged | bad)
