@@ -162,11 +162,12 @@ def time_roofline(S, steps, reps=2):
 def time_roofline_chunked(S, steps, chunk):
     f = roofline_loop(CAP, steps)
     lag = np.round(delays(S) / DT).astype(np.int32)
+    lag = np.concatenate([lag, np.full(-S % chunk, lag[-1])])  # pad the last chunk, as fpjax's
     a = jnp.full((chunk,), float(np.exp(-DT / 1.1)))
     b = jnp.full((chunk,), 1e-3)
     block(f(jnp.asarray(lag[:chunk]), a, b))
     t0 = time.perf_counter()
-    for lo in range(0, S, chunk):
+    for lo in range(0, lag.size, chunk):
         block(f(jnp.asarray(lag[lo:lo + chunk]), a, b))
     return time.perf_counter() - t0
 
