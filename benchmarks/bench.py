@@ -324,7 +324,9 @@ def main(quick=False):
     # horizons long enough that the fixed cost of a call (discretisation, first touch of the
     # freshly allocated ring buffers: ~50 ms at 10^3 scenarios) is a small share of the run
     jsteps = {1: 3000, 100: 2000, 1000: 2000, 10_000: 2000, 100_000: 2000}
-    nsteps = {1: 1000, 100: 1000, 1000: 1000, 10_000: 60, 100_000: 20}
+    # NumPy too needs a few hundred steps before the first touch of its freshly allocated
+    # (S, capacity) buffers stops dominating (60 steps at 10^4 measured it 3-5x slower)
+    nsteps = {1: 1000, 100: 1000, 1000: 1000, 10_000: 400, 100_000: 100}
     if quick:
         jsteps = {k: v // 10 for k, v in jsteps.items()}
         nsteps = {k: max(5, v // 10) for k, v in nsteps.items()}
@@ -417,11 +419,11 @@ def main(quick=False):
         steps_c = jsteps[10_000]
         rounds = []
         for _ in range(3):
-            el_np, _ = time_numpy("proposed", 10_000, 200)
+            el_np, _ = time_numpy("proposed", 10_000, 400)
             el_j4 = time_chunked(f, 10_000, chunk)
             el_rf = time_roofline_chunked(10_000, steps_c, chunk)
             el_j5 = time_chunked(f, 100_000, chunk)
-            rd = dict(numpy_rate=1e4 * 200 / el_np, jax_rate_1e4=1e4 * steps_c / el_j4,
+            rd = dict(numpy_rate=1e4 * 400 / el_np, jax_rate_1e4=1e4 * steps_c / el_j4,
                       roofline_rate=1e4 * steps_c / el_rf, jax_rate_1e5=1e5 * steps_c / el_j5,
                       loadavg=os.getloadavg()[0])
             rd["x_numpy"] = rd["jax_rate_1e4"] / rd["numpy_rate"]
