@@ -570,10 +570,20 @@ def render(res):
         rate = mm["S"] * mm["steps"] / mm["seconds"]
         add(f"\nPeak memory does not grow with the horizon (metrics are accumulated in the "
             f"scan carry; only the subsample's trajectory is stored, at a fixed decimation), so "
-            f"10^5 scenarios × 10^5 steps need the same peak as above: within the 8 GiB target. "
-            f"The full 10^5 × 10^5 run (10^10 scenario-steps) was not run here: at the "
-            f"{rate:.3g} scenario-steps/s of this probe it takes about "
-            f"{1e10 / rate / 3600:.1f} h on this machine.\n")
+            f"10^5 scenarios × 10^5 steps need the same peak as above: within the 8 GiB target.")
+        full = res.get("memory_full")
+        if full and "error" not in full:
+            add(f"\nThe full run, made separately (`python benchmarks/bench.py --memory {full['S']} "
+                f"{full['steps']} {full['chunk']} {full['n_traj']}`, one device, recorded into "
+                f"results.json as `memory_full`): {full['S']:,} scenarios × {full['steps']:,} "
+                f"steps ({full['S'] * full['steps']:.0e} scenario-steps, metrics for all, "
+                f"trajectory of {full['n_traj']} scenarios {full['trace_shape']}) in "
+                f"{full['seconds'] / 60:.1f} min, peak RSS **{full['peak_rss_mib']:.0f} MiB**"
+                + (f" ({full['note']})" if full.get("note") else "") + ".\n")
+        else:
+            add(f"The full 10^5 × 10^5 run (10^10 scenario-steps) was not run here: at the "
+                f"{rate:.3g} scenario-steps/s of this probe it takes about "
+                f"{1e10 / rate / 3600:.1f} h on this machine.\n")
     g = res.get("gradient")
     if g:
         add("## Gradient\n")

@@ -85,3 +85,17 @@ def test_block_needs_long_enough_delays_named_before_compiling():
         resolve_block(cfg, cols)
     cfg.sim.block = 0
     assert resolve_block(cfg, cols) == 0
+
+
+def test_block_mode_never_copies_the_ring():
+    """The block start writes the pending rows into the ring in place: no copy of a (batch,
+    capacity, ...) buffer in the compiled loop (a copy per block would cost as much as ~64
+    per-step pushes)."""
+    import re
+
+    S, K = 16, 64
+    sys_ = fpjax.closed_loop("proposed", n=1, m=1, dt=DT, capacity=K, r=1, block=D)
+    hlo = batch_simulator(sys_, 1.0).lower(stack([dcmotor_params(h=0.3)] * S)).compile().as_text()
+    copies = [ln for ln in hlo.splitlines()
+              if re.search(rf"\[{S},{K}(,\d+)?\]\{{[^}}]*\}} copy\(", ln)]
+    assert not copies, "\n".join(copies[:5])
