@@ -38,13 +38,13 @@ def _pair(h, hm):
     ref = steps_reference()
     sine = ref._replace(amp=ref.amp + 100.0, omega=ref.omega + 0.3, phase=ref.phase + 0.2)
     return stack([dcmotor_params(h=h, h_model=hm, p0=1.0, reference=ref),
-                  dcmotor_params(h=h + 0.07, h_model=hm, p0=1.0, reference=sine)])
+                  dcmotor_params(h=h + 0.07, h_model=hm + 0.0037, p0=1.0, reference=sine)])
 
 
 @pytest.mark.parametrize("scheme", sorted(fpjax.SCHEMES))
 def test_block_loop_equals_per_step_loop(scheme):
     kw = dict(n=1, m=1, dt=DT, capacity=CAP, r=1)
-    P = _pair(0.305, 0.3)  # fractional true delay, whole-step model delay
+    P = _pair(0.305, 0.3)  # fractional true delays; whole-step, then fractional model delay
     ref, _, _ = batch_simulator(fpjax.closed_loop(scheme, **kw), T)(P)
     got, _, _ = batch_simulator(fpjax.closed_loop(scheme, block=D, **kw), T)(P)
     for name in ("iae", "ise", "rms_e_tail", "max_abs_e_tail"):
