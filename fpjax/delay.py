@@ -45,7 +45,7 @@ class DelayLine(NamedTuple):
     step: Callable
     block: int = 0
     start: Callable | None = None
-    tap_at: Callable | None = None  # block mode: tap_at(buf, k, c) = tap(buf, k, lag_max - c)
+    tap_at: Callable | None = None  # tap_at(buf, k, lag_max, c) = tap(buf, k, lag_max - c)
 
 
 def delay_line(capacity: int, width: int, block: int = 0, extra: int = 1) -> DelayLine:
@@ -55,9 +55,11 @@ def delay_line(capacity: int, width: int, block: int = 0, extra: int = 1) -> Del
     pushed at ``k``); lags must satisfy ``0 <= lag < capacity`` (checked before compiling by
     :func:`fpjax.validate.check_params`).
 
-    ``block = D > 1`` selects block mode (module doc): lags must then lie in ``[D, lag_max]``
-    with ``lag_max - lag <= extra`` for the ``lag_max`` given to ``start``, and ``start`` must
-    be called at every step ``k0`` that is a multiple of ``D`` before the block's steps.
+    ``tap_at(buf, k, lag_max, c)`` taps lag ``lag_max - c`` for a static ``c``: in block mode a
+    plain slice of the window. ``block = D > 1`` selects block mode (module doc): lags must
+    then lie in ``[D, lag_max]`` with ``c <= extra`` for the ``lag_max`` given to ``start``,
+    and ``start`` must be called at every step ``k0`` that is a multiple of ``D`` before the
+    block's steps.
     """
     if capacity < 1 or width < 1:
         raise ValueError(f"delay_line needs capacity >= 1 and width >= 1, got {capacity}, {width}")
@@ -82,7 +84,10 @@ def delay_line(capacity: int, width: int, block: int = 0, extra: int = 1) -> Del
         buf = push(buf, k, row)
         return buf, tuple(tap(buf, k, lag) for lag in lags)
 
-    return DelayLine(capacity, width, init, push, tap, step)
+    def tap_at(buf, k, lag_max, c: int):
+        return tap(buf, k, lag_max - c)
+
+    return DelayLine(capacity, width, init, push, tap, step, 0, None, tap_at)
 
 
 def _block_line(capacity: int, width: int, D: int, extra: int) -> DelayLine:
@@ -112,9 +117,10 @@ def _block_line(capacity: int, width: int, D: int, extra: int) -> DelayLine:
         i = (jnp.mod(k, D) + b.lag_max - lag).astype(jnp.int32)
         return lax.dynamic_slice(b.win, (i, jnp.int32(0)), (1, width))[0]
 
-    def tap_at(b: BlockBuf, k, c: int):
-        # a static offset into the window: one index shared by the batch, a plain slice
-        # (a per-scenario lag is a gather, which XLA CPU runs element by element)
+    def tap_at(b: BlockBuf, k, lag_max, c: int):
+        # lag_max is the one the block was opened with: a static offset into the window, one
+        # index shared by the batch, a plain slice (a per-scenario lag is a gather, which XLA
+        # CPU runs element by element)
         i = (jnp.mod(k, D) + c).astype(jnp.int32)
         return lax.dynamic_slice(b.win, (i, jnp.int32(0)), (1, width))[0]
 

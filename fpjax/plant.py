@@ -117,11 +117,8 @@ def lti_plant(n: int, m: int, dt: float, capacity: int, varying_delay: bool = Fa
             Ga = c.Gam @ c.Bt - Gb
         else:
             N, f, Ga, Gb = c.N, c.f, c.Ga, c.Gb
-        if block > 1:  # the window starts at lag N + 1
-            u_b, u_a = line.tap_at(ubuf, k, 1), line.tap_at(ubuf, k, 0)
-        else:
-            u_b = line.tap(ubuf, k, N)  # u_{k-N}
-            u_a = line.tap(ubuf, k, N + 1)  # u_{k-N-1}
+        u_b = line.tap_at(ubuf, k, N + 1, 1)  # u_{k-N}
+        u_a = line.tap_at(ubuf, k, N + 1, 0)  # u_{k-N-1}
         x_next = c.Phi @ s.x + Ga @ u_a + Gb @ u_b + c.Gd
         u_seen = jnp.where(f > 0, u_a, u_b)  # the input at exactly t_k - h
         return PlantState(x_next, ubuf), (x_next, u_seen)

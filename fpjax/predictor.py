@@ -96,9 +96,6 @@ def predictor(kind: str, n: int, m: int, dt: float, capacity: int, *, r: int = 2
     # the row of step k-1 is pushed at step k, so a row's ring index is the step that pushed it
     # (lag N̂ reads step k-1-N̂'s row); the taps use lags N̂+1, N̂ and, corrected, N̂-1
     line = delay_line(capacity, width, block, extra=2 if corrected else 1)
-
-    def tap(buf, k, lag, c: int):  # c: the lag's static offset below N̂ + 1 (block mode)
-        return line.tap_at(buf, k, c) if block > 1 else line.tap(buf, k, lag)
     obs = disturbance_predictor(n, m, r, dt, gain_rule) if uses_obs else None
 
     def discretise(model: ModelParams, op: ObserverParams, u_hist, x0) -> PredictorCoeffs:
@@ -128,7 +125,7 @@ def predictor(kind: str, n: int, m: int, dt: float, capacity: int, *, r: int = 2
             return s, (x, x, jnp.zeros_like(x))
         v_prev = mv(c.B, u_prev) + s.dhat
         buf = line.push(s.buf, k, jnp.concatenate([u_prev, v_prev, s.P_prev]))
-        row_N = tap(buf, k, c.N, 1)  # the row of step k-1-N̂
+        row_N = line.tap_at(buf, k, c.N + 1, 1)  # the row of step k-1-N̂
         v_N = row_N[m:m + n]
         S = mv(c.Gam, v_prev) + mv(c.Phi, s.S) - mv(c.Wend, v_N)
         # Re-sync without a branch: R restarts (empty sum) every `period` steps and adds one
@@ -139,13 +136,13 @@ def predictor(kind: str, n: int, m: int, dt: float, capacity: int, *, r: int = 2
         S = jnp.where(phase == c.N, R, S)
         P = mv(c.eAh, x) + S + mv(c.F, v_N)
         if uses_obs:
-            u_a = tap(buf, k, c.N + 1, 0)[:m]
+            u_a = line.tap_at(buf, k, c.N + 1, 0)[:m]
             Z = obs.step(c.obs, s.Z, (k, s.x_prev, x, u_a, row_N[:m]))
             dhat, _ = obs.estimate(c.obs, Z, x)
         else:
             Z, dhat = s.Z, s.dhat
         if corrected:
-            P_N = jnp.where(c.N == 0, P, tap(buf, k, jnp.maximum(c.N - 1, 0), 2)[m + n:])
+            P_N = jnp.where(c.N == 0, P, line.tap_at(buf, k, c.N + 1, 2)[m + n:])
             P_back = (1.0 - c.f) * P_N + c.f * row_N[m + n:]
             X = P + x - P_back
         else:

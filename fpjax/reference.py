@@ -28,13 +28,17 @@ class RefParams(NamedTuple):
     phase: jnp.ndarray  # (n,) rad
 
 
+def _level(p: RefParams, t):
+    """The piecewise-constant part at time ``t``."""
+    jumps = p.levels[:, 1:] - p.levels[:, :-1]  # (n, L-1)
+    return p.levels[:, 0] + jumps @ (t >= p.times).astype(p.amp.dtype)
+
+
 def reference(p: RefParams, t):
     """``(x_r(t), x_r'(t))`` at a scalar time ``t`` (each of shape (n,))."""
     t = jnp.asarray(t, p.amp.dtype)
-    jumps = p.levels[:, 1:] - p.levels[:, :-1]  # (n, L-1)
-    on = (t >= p.times).astype(p.amp.dtype)  # (L-1,)
     arg = p.omega * t + p.phase
-    x = p.levels[:, 0] + jumps @ on + p.amp * jnp.sin(arg)
+    x = _level(p, t) + p.amp * jnp.sin(arg)
     dx = p.amp * p.omega * jnp.cos(arg)
     return x, dx
 
@@ -77,11 +81,7 @@ def reference3(p: RefParams, rs: RefShifts, t, ahead, back, sc=None):
     if sc is None:
         sc = phase(p, t)
     s, c = sc[0], sc[1]
-    jumps = p.levels[:, 1:] - p.levels[:, :-1]
-
-    def level(tau):
-        return p.levels[:, 0] + jumps @ (tau >= p.times).astype(p.amp.dtype)
-
+    level = lambda tau: _level(p, tau)  # noqa: E731
     s_a = s * rs.cos_ahead + c * rs.sin_ahead
     c_a = c * rs.cos_ahead - s * rs.sin_ahead
     s_b = s * rs.cos_back - c * rs.sin_back

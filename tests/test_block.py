@@ -29,7 +29,7 @@ def test_block_line_taps_equal_the_per_step_line():
         a, b = plain.push(a, k, rows[k]), blk.push(b, k, rows[k])
         for c in range(3):
             want = np.asarray(plain.tap(a, k, lag_max - c))
-            np.testing.assert_array_equal(want, np.asarray(blk.tap_at(b, k, c)))
+            np.testing.assert_array_equal(want, np.asarray(blk.tap_at(b, k, lag_max, c)))
             np.testing.assert_array_equal(want, np.asarray(blk.tap(b, k, lag_max - c)))
 
 
