@@ -13,6 +13,21 @@ _NO_DEADLOCK = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 if "xla_cpu_enable_concurrency_optimized_scheduler" not in _os.environ.get("XLA_FLAGS", ""):
     _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " " + _NO_DEADLOCK).strip()
 
+# YNNPACK (XLA CPU's library for dots and reductions, in jaxlib 0.10) takes over the batched
+# small matrix-vector products of the loops (a reduce over 2-6 elements per scenario) from
+# about 1000 scenarios per call, and runs them slower than XLA's own loops: measured 1.4-1.7x
+# on the whole proposed loop at 1024-10^4 scenarios per call (benchmarks/limits.md). Off
+# unless XLA_FLAGS already chooses (``--xla_cpu_experimental_ynn_fusion_type=...``).
+try:
+    from jaxlib.version import __version__ as _jaxlib_version
+
+    _HAS_YNN = tuple(int(p) for p in _jaxlib_version.split(".")[:2]) >= (0, 10)
+except Exception:  # noqa: BLE001 - an unknown jaxlib: leave its flags alone
+    _HAS_YNN = False
+if _HAS_YNN and "xla_cpu_experimental_ynn_fusion_type" not in _os.environ.get("XLA_FLAGS", ""):
+    _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "")
+                                + " --xla_cpu_experimental_ynn_fusion_type=").strip()
+
 import jax as _jax  # noqa: E402
 
 if _os.environ.get("FPJAX_X64", "1") != "0":
