@@ -417,25 +417,45 @@ def main(quick=False):
         print("[bench] interleaved target rounds", flush=True)
         f = keep_f["proposed"]
         steps_c = jsteps[10_000]
+        # the same loop over half the horizon: the difference of the two runs is the cost of
+        # the steps alone, each call's fixed cost (discretisation, buffer fills, transfers)
+        # cancelled -- measured the same way for all three engines (NumPy: 200 vs 400 steps)
+        half = steps_c // 2
+        f_half = sm.batch_simulator(loop("proposed"), half * DT)
+        block(f_half(jax_params(chunk)))
         rounds = []
         for _ in range(3):
             el_np, _ = time_numpy("proposed", 10_000, 400)
+            el_np2, _ = time_numpy("proposed", 10_000, 200)
             el_j4 = time_chunked(f, 10_000, chunk)
+            el_j4h = time_chunked(f_half, 10_000, chunk)
             el_rf = time_roofline_chunked(10_000, steps_c, chunk)
+            el_rfh = time_roofline_chunked(10_000, half, chunk)
             el_j5 = time_chunked(f, 100_000, chunk)
             rd = dict(numpy_rate=1e4 * 400 / el_np, jax_rate_1e4=1e4 * steps_c / el_j4,
                       roofline_rate=1e4 * steps_c / el_rf, jax_rate_1e5=1e5 * steps_c / el_j5,
+                      numpy_marginal=1e4 * 200 / max(el_np - el_np2, 1e-9),
+                      jax_marginal=1e4 * (steps_c - half) / max(el_j4 - el_j4h, 1e-9),
+                      roofline_marginal=1e4 * (steps_c - half) / max(el_rf - el_rfh, 1e-9),
+                      jax_fixed_s=max(el_j4 - 2 * (el_j4 - el_j4h), 0.0),
                       loadavg=os.getloadavg()[0])
             rd["x_numpy"] = rd["jax_rate_1e4"] / rd["numpy_rate"]
             rd["frac_roofline"] = rd["jax_rate_1e4"] / rd["roofline_rate"]
             rd["keep_1e5"] = rd["jax_rate_1e5"] / rd["jax_rate_1e4"]
+            rd["x_numpy_marginal"] = rd["jax_marginal"] / rd["numpy_marginal"]
+            rd["frac_roofline_marginal"] = rd["jax_marginal"] / rd["roofline_marginal"]
             rounds.append(rd)
             print(f"[bench]   round: x{rd['x_numpy']:.1f} numpy, {rd['frac_roofline']:.0%} roof,"
-                  f" 1e5 keeps {rd['keep_1e5']:.0%} (load {rd['loadavg']:.1f})", flush=True)
+                  f" 1e5 keeps {rd['keep_1e5']:.0%}; steps alone: x{rd['x_numpy_marginal']:.1f}"
+                  f" numpy, {rd['frac_roofline_marginal']:.0%} roof (load {rd['loadavg']:.1f})",
+                  flush=True)
         res["targets_interleaved"] = dict(
-            rounds=rounds, **{k: float(np.median([r[k] for r in rounds]))
-                              for k in ("x_numpy", "frac_roofline", "keep_1e5", "numpy_rate",
-                                        "jax_rate_1e4", "roofline_rate", "jax_rate_1e5")})
+            rounds=rounds, half_steps=half,
+            **{k: float(np.median([r[k] for r in rounds]))
+               for k in ("x_numpy", "frac_roofline", "keep_1e5", "numpy_rate", "jax_rate_1e4",
+                         "roofline_rate", "jax_rate_1e5", "numpy_marginal", "jax_marginal",
+                         "roofline_marginal", "jax_fixed_s", "x_numpy_marginal",
+                         "frac_roofline_marginal")})
     if not quick:
         print("[bench] gradient", flush=True)
         res["gradient"] = gradient_cost(256, 1000, 100)
@@ -534,6 +554,20 @@ def render(res):
                      f"×{r['x_numpy']:.1f}, {100 * r['frac_roofline']:.0f} %, "
                      f"{100 * r['keep_1e5']:.0f} % at load {r['loadavg']:.1f}"
                      for r in ti["rounds"]) + ").")
+        if "jax_marginal" in ti:
+            t.append(
+                f"- the steps alone (each engine timed over {2 * ti['half_steps']} and "
+                f"{ti['half_steps']} steps, NumPy over 400 and 200, in the same rounds; the "
+                "difference cancels every call's fixed cost: fpjax's discretisation, buffer "
+                "fills and transfers, which the NumPy rate above already leaves out): "
+                f"**{ti['x_numpy_marginal']:.1f} × NumPy**, **"
+                f"{100 * ti['frac_roofline_marginal']:.0f} % of the roofline** (fpjax "
+                f"{ti['jax_marginal']:.3g}/s, NumPy {ti['numpy_marginal']:.3g}/s, roofline "
+                f"{ti['roofline_marginal']:.3g}/s; fpjax's fixed cost "
+                f"{ti['jax_fixed_s']:.2f} s of the 10^4 run; per round: " + "; ".join(
+                    f"×{r['x_numpy_marginal']:.1f}, {100 * r['frac_roofline_marginal']:.0f} %"
+                    for r in ti["rounds"]) + "). Differences of two timings are noisier than "
+                "either: read the per-round values.")
     comp = {n: max(rows[s].get("compile_s", 0.0) for s in sizes) for n, rows in C.items()}
     t.append("- compile time, worst over batch sizes: " + ", ".join(
         f"{n} {v:.1f} s" for n, v in comp.items()) + " (target ≤ 10 s).")
