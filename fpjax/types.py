@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 
 
 def cast(tree, dtype):
@@ -16,6 +15,67 @@ def cast(tree, dtype):
     return jax.tree_util.tree_map(one, tree)
 
 
+# Higham (2005), "The scaling and squaring method for the matrix exponential revisited":
+# the [13/13] Padé approximant is accurate to double round-off for ||A||_1 <= theta_13.
+_PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0,
+           129060195264000.0, 10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0,
+           40840800.0, 960960.0, 16380.0, 182.0, 1.0)
+_THETA13 = 5.371920351148152
+
+
+def _mm(a, b):
+    """Product of two small matrices as one multiply-and-sum: XLA CPU runs a batched ``dot``
+    of tiny matrices one matrix at a time (~0.4 µs each), an elementwise kernel runs them all."""
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
+def _solve_small(A, B):
+    """``A⁻¹ B`` for a small square ``A`` by Gauss-Jordan elimination with partial pivoting,
+    unrolled over the (static) size, elementwise only (no LAPACK call per matrix)."""
+    q = A.shape[-1]
+    M = jnp.concatenate([A, B], axis=-1)
+    rows = jnp.arange(q)
+    for j in range(q):
+        p = jnp.argmax(jnp.where(rows >= j, jnp.abs(M[:, j]), -1.0))
+        rj, rp = M[j], jnp.sum(jnp.where((rows == p)[:, None], M, 0.0), axis=0)
+        M = jnp.where((rows == j)[:, None], rp[None], jnp.where((rows == p)[:, None], rj[None], M))
+        pivot_row = (M[j] / M[j, j])[None]
+        M = jnp.where((rows == j)[:, None], pivot_row, M - M[:, j:j + 1] * pivot_row)
+    return M[:, q:]
+
+
+def expm(M, max_squarings: int = 16):
+    """``e^M`` of a small square matrix: scaling and squaring with the [13/13] Padé approximant
+    (Higham 2005), the algorithm of ``scipy.linalg.expm`` and ``jax.scipy.linalg.expm`` at
+    their highest order, for every norm. Built from elementwise kernels only, so that a batch
+    of 10^3 small matrices (the discretisation of every scenario) costs microseconds, not
+    milliseconds: JAX's ``expm`` under ``vmap`` evaluates all five Padé orders and runs its
+    products as batched ``dot`` calls. Squarings: a static ``max_squarings`` (as JAX's), each
+    applied where needed; NaN beyond it (as JAX's). Reverse-differentiable (no traced bound).
+    """
+    q = M.shape[-1]
+    norm = jnp.max(jnp.sum(jnp.abs(M), axis=-2), axis=-1)
+    need = jnp.maximum(0.0, jnp.ceil(jnp.log2(norm / _THETA13)))
+    n_sq = jnp.where(jnp.isfinite(need), need, 0.0).astype(jnp.int32)
+    A = jnp.ldexp(M, -jnp.minimum(n_sq, max_squarings))
+    eye = jnp.eye(q, dtype=M.dtype)
+    b = _PADE13
+    A2 = _mm(A, A)
+    A4 = _mm(A2, A2)
+    A6 = _mm(A4, A2)
+    U = _mm(A, _mm(A6, b[13] * A6 + b[11] * A4 + b[9] * A2)
+            + b[7] * A6 + b[5] * A4 + b[3] * A2 + b[1] * eye)
+    V = _mm(A6, b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 \
+        + b[0] * eye
+    R = _solve_small(V - U, V + U)
+
+    def square(R, i):
+        return jnp.where(i < n_sq, _mm(R, R), R), None
+
+    R, _ = jax.lax.scan(square, R, jnp.arange(max_squarings, dtype=jnp.int32))
+    return jnp.where(n_sq > max_squarings, jnp.nan, R)
+
+
 def expm_phi(A, s):
     """``(e^{A s}, ∫_0^s e^{A τ} dτ)`` from one ``expm([[A, I], [0, 0]] s)`` (top-right block).
 
@@ -25,7 +85,7 @@ def expm_phi(A, s):
     n = A.shape[0]
     M = jnp.zeros((2 * n, 2 * n), A.dtype)
     M = M.at[:n, :n].set(A).at[:n, n:].set(jnp.eye(n, dtype=A.dtype))
-    E = jsl.expm(M * s)
+    E = expm(M * s)
     return E[:n, :n], E[:n, n:]
 
 
@@ -39,7 +99,7 @@ def expm_foh(M, s):
     eye = jnp.eye(q, dtype=M.dtype)
     big = jnp.zeros((3 * q, 3 * q), M.dtype)
     big = big.at[:q, :q].set(M * s).at[:q, q:2 * q].set(eye * s).at[q:2 * q, 2 * q:].set(eye)
-    E = jsl.expm(big)
+    E = expm(big)
     return E[:q, :q], E[:q, q:2 * q], E[:q, 2 * q:]
 
 

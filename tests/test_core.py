@@ -38,6 +38,36 @@ def test_split_delay_snaps_whole_steps():
     assert int(N) == 3 and abs(float(f) - 0.5) < 1e-12
 
 
+@pytest.mark.parametrize("q", [2, 6, 12])
+def test_expm_matches_scipy_for_every_norm(q):
+    """fpjax's elementwise Padé-13 expm against SciPy's, batched, from tiny to large norms
+    (0 to 9 squarings), on random, stiff (one fast eigenvalue) and nilpotent matrices."""
+    from fpjax.types import expm
+
+    rng = np.random.default_rng(q)
+    mats = []
+    for scale in (0.0, 1e-8, 1e-3, 0.5, 5.0, 60.0, 1e3):
+        G = rng.standard_normal((q, q))
+        mats.append(scale * G / max(np.abs(G).sum(0).max(), 1e-300))
+    stiff = np.diag(-np.logspace(0, 2, q)) + 0.1 * np.triu(rng.standard_normal((q, q)), 1)
+    mats += [stiff, np.triu(rng.standard_normal((q, q)), 1)]
+    M = np.stack(mats)
+    got = np.asarray(jax.jit(jax.vmap(expm))(jnp.asarray(M)))
+    theirs = np.asarray(jax.vmap(jax.scipy.linalg.expm)(jnp.asarray(M)))
+    for Mi, Gi, Ji in zip(M, got, theirs):
+        ref = scipy.linalg.expm(Mi)
+        size = max(1.0, np.max(np.abs(ref)))
+        err, err_jax = np.max(np.abs(Gi - ref)) / size, np.max(np.abs(Ji - ref)) / size
+        # round-off for well-scaled matrices; for large norms (non-normal, conditioning
+        # grows) within 1e-13 ||M||_1 and no worse than JAX's own expm by more than 10x
+        assert err <= 1e-13 * max(1.0, np.abs(Mi).sum(0).max()), (Mi, err)
+        assert err <= 10 * err_jax + 1e-15, (Mi, err, err_jax)
+    # beyond 16 squarings: NaN, as JAX's expm; gradients through it are finite
+    assert np.isnan(np.asarray(expm(jnp.asarray(1e7 * np.eye(q) + 0.0)))).all()
+    g = jax.grad(lambda a: jnp.sum(expm(a * jnp.asarray(M[4]))))(1.0)
+    assert np.isfinite(float(g))
+
+
 def test_lti_scalar_step_matches_closed_form_with_fractional_delay():
     a, b, d, U, x0, h, dt = -0.7, 2.0, 0.3, 1.5, 0.4, 0.35, 0.1
     plant = lti_plant(1, 1, dt, capacity=8)
