@@ -276,6 +276,35 @@ def scaling_probe(S, steps):
     return out
 
 
+def both_cores_probe(S, steps, chunk):
+    """The proposed loop at S scenarios on both cores, as ``fpjax-sweep`` runs it: two host
+    devices (``fpjax.parallel``), each a slice of ``chunk`` scenarios per call; against one
+    device in chunks of ``chunk`` and the (single-threaded) NumPy loop, in this process."""
+    from fpjax import parallel
+
+    system = loop("proposed")
+    T = steps * DT
+    devs = jax.devices()
+    P = sm.to_numpy(jax_params(S))
+    one = sm.batch_simulator(system, T)
+    block(one(jax_params(chunk)))
+    two = parallel.sharded_batch_simulator(system, T, mesh=parallel.local_mesh(devs[:2]))
+    block(two(jax_params(2 * chunk)))
+    r1, r2 = [], []
+    for _ in range(3):
+        for fn, c, r in ((one, chunk, r1), (two, 2 * chunk, r2)):
+            t0 = time.perf_counter()
+            sm.run_in_chunks(fn, P, c)
+            r.append(S * steps / (time.perf_counter() - t0))
+    el_np, _ = time_numpy("proposed", S, 400)
+    out = dict(S=S, steps=steps, chunk_per_device=chunk, n_devices=len(devs),
+               one_device_rate=float(np.median(r1)), two_device_rate=float(np.median(r2)),
+               numpy_rate=S * 400 / el_np, numpy_steps=400)
+    out["speedup"] = out["two_device_rate"] / out["one_device_rate"]
+    out["x_numpy"] = out["two_device_rate"] / out["numpy_rate"]
+    return out
+
+
 def run_probe(args, device_count=None, timeout=900):
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
@@ -464,6 +493,9 @@ def main(quick=False):
                          for s in (100, 400)]
         print("[bench] multi-device probe", flush=True)
         res["multi_device"] = run_probe(["--scaling", "4096", "2000"], device_count=4)
+        print("[bench] both-cores probe", flush=True)
+        res["both_cores"] = run_probe(["--both-cores", "10000", "2000", str(chunk)],
+                                      device_count=2)
     info["loadavg_end"] = os.getloadavg()
     res["total_s"] = time.perf_counter() - t_start
     return res
@@ -568,6 +600,17 @@ def render(res):
                     f"×{r['x_numpy_marginal']:.1f}, {100 * r['frac_roofline_marginal']:.0f} %"
                     for r in ti["rounds"]) + "). Differences of two timings are noisier than "
                 "either: read the per-round values.")
+    bc = res.get("both_cores")
+    if bc and "two_device_rate" in bc:
+        t.append(f"- on both cores, as `fpjax-sweep` runs it (two host devices, "
+                 f"`fpjax.parallel`, {bc['chunk_per_device']} scenarios per device and call; "
+                 f"a separate process): proposed at {bc['S']:,} scenarios "
+                 f"{bc['two_device_rate']:.3g}/s against {bc['one_device_rate']:.3g}/s on one "
+                 f"device in the same process ({bc['speedup']:.2f} ×), **{bc['x_numpy']:.1f} × "
+                 f"the NumPy loop** run in that process ({bc['numpy_rate']:.3g}/s over "
+                 f"{bc['numpy_steps']} steps; NumPy's loop is single-threaded).")
+    elif bc:
+        t.append(f"- both-cores probe failed: `{bc.get('error', '')[-300:]}`")
     comp = {n: max(rows[s].get("compile_s", 0.0) for s in sizes) for n, rows in C.items()}
     t.append("- compile time, worst over batch sizes: " + ", ".join(
         f"{n} {v:.1f} s" for n, v in comp.items()) + " (target ≤ 10 s).")
@@ -718,6 +761,7 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true", help="small sizes; writes nothing")
     ap.add_argument("--memory", nargs=4, type=int, metavar=("S", "STEPS", "CHUNK", "NTRAJ"))
     ap.add_argument("--scaling", nargs=2, type=int, metavar=("S", "STEPS"))
+    ap.add_argument("--both-cores", nargs=3, type=int, metavar=("S", "STEPS", "CHUNK"))
     ap.add_argument("--limits", default=str(HERE / "limits.md"),
                     help="markdown appended as 'What limits the rate' (kept by hand)")
     ap.add_argument("--render", action="store_true",
@@ -733,6 +777,8 @@ if __name__ == "__main__":
         print(json.dumps(memory_probe(*a.memory)))
     elif a.scaling:
         print(json.dumps(scaling_probe(*a.scaling)))
+    elif a.both_cores:
+        print(json.dumps(both_cores_probe(*a.both_cores)))
     else:
         res = main(quick=a.quick)
         text = render(res)
