@@ -520,7 +520,7 @@ def render(res):
     add("## Machine\n")
     add(f"- CPU: {m['cpu']}, {m['cores']} cores, {fmt(m['mem_gib'])} GiB RAM; {m['platform']}")
     add(f"- Python {m['python']}, JAX {m['jax']} (backend `{m['backend']}`), NumPy {m['numpy']}")
-    add(f"- XLA_FLAGS: `{m['xla_flags']}` (see Core changes)")
+    add(f"- XLA_FLAGS: `{m['xla_flags']}` (`import fpjax` sets both; see What limits the rate)")
     add(f"- Load average at start / end: {tuple(round(x, 1) for x in m['loadavg_start'])} / "
         f"{tuple(round(x, 1) for x in m['loadavg_end'])}. The machine is shared with other "
         "processes during the run, so absolute rates are pessimistic; the ratios compare runs "
