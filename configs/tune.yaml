@@ -25,6 +25,8 @@ controller:          # start the observer-based controllers from a stable settin
 sim:
   bound: 1.0e4       # divergence bound of the held-out evaluation (as fpjax-sim)
   tail_fraction: 0.3333333333333333
+  block: auto        # training delay lines in blocks of D steps (every delay training can reach
+                     # >= (D+1) dt; a tuned delay needs a low bound); 0: per step
 
 tune:
   steps: 60          # optimiser steps

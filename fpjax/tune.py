@@ -368,6 +368,9 @@ def _carry_floats(system) -> int:
 def _checkpoint_every(prob: Problem) -> int:
     steps = n_steps(prob.T, prob.system.dt)
     ce = prob.checkpoint_every or auto_checkpoint(steps, _carry_floats(prob.system))
+    D = int(getattr(prob.system, "block", 0) or 0)
+    if D:  # a multiple of the delay block (a longer one than the horizon is one block)
+        return max(D, int(round(int(ce) / D)) * D)
     return min(int(ce), steps)
 
 

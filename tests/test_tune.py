@@ -45,6 +45,32 @@ def _problem(grad_mode):
     return tn, data
 
 
+def test_block_mode_training_equals_per_step_lines():
+    """fpjax-tune trains on block-mode delay lines when the delays allow (sim.block=auto): the
+    objective and its reverse-mode gradient equal the per-step lines' (remat blocks rounded to
+    a multiple of the delay block)."""
+    from fpjax.validate import block_for
+
+    dt, T = 1e-2, 8.0
+    specs = (tu.ParamSpec("controller.kp", KP0), tu.ParamSpec("controller.ki", KI0))
+    sampler, lo, hi = tu.sampler_of({"plant.da_rel": (-0.3, 0.3), "disturbance.d": (0.0, 10.0)})
+    data = tu.Data(_base(), tu.objective_nums(cap=1e12), lo, hi)
+    vals = {"controller.kp": F64(KP0), "controller.ki": F64(KI0)}
+    key = jax.random.PRNGKey(3)
+    out = []
+    for block in (0, block_for(1.0, dt)):
+        system = fpjax.closed_loop("proposed", n=1, m=1, dt=dt, capacity=capacity_for(1.2, dt),
+                                   r=1, block=block)
+        prob = tu.Problem(system, specs, sampler, T, 3, cost="ise", risk="mean",
+                          checkpoint_every=50)
+        obj = tu.objective_fn(prob)
+        out.append(jax.jit(jax.value_and_grad(lambda v: obj(v, key, data)[0]))(vals))
+    assert out[1][0] == pytest.approx(float(out[0][0]), rel=1e-12)
+    for k in vals:
+        assert float(out[1][1][k]) == pytest.approx(float(out[0][1][k]), rel=1e-10)
+    assert block_for(1.0, dt) == 64 and tu._checkpoint_every(prob) == 64
+
+
 @pytest.fixture(scope="module")
 def proposed():
     """Proposed controller (r = 1) on the DC motor with a 1 s delay, 3 sampled scenarios,

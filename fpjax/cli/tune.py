@@ -145,6 +145,30 @@ def _struct_key(cfg, scheme, specs, sampler, dtype):
             str(dtype), tuple(s.knob for s in specs), sampler)
 
 
+def _train_block(cfg, base, specs, ranges) -> int:
+    """Delay lines in blocks while training (``sim.block``, auto by default; the same numbers
+    as per-step lines): reverse mode then reads each block's delayed values as one slice
+    instead of scattering a cotangent into the ring buffers at every step (measured 7x faster
+    gradients, benchmarks/RESULTS.md). The block must fit every delay training can reach:
+    the configured ones, the low ends of the sampled ranges, and the lower bound of a tuned
+    delay (an unbounded tuned delay: per-step lines)."""
+    from fpjax.cli.common import resolve_block
+
+    hs = {}
+    for k in ("plant.h", "controller.h"):
+        vals = [float(base[k])] if k in base else []
+        if k in ranges:
+            vals.append(float(ranges[k][0]))
+        for s in specs:
+            if s.knob == k:
+                if s.low is None:
+                    return 0
+                vals += [float(s.low), float(s.init)]
+        if vals:
+            hs[k] = np.asarray(vals)
+    return resolve_block(cfg, hs)
+
+
 def setup(cfg: DictConfig):
     """Everything both modes need, checked before compiling."""
     from fpjax import tune as tu
@@ -158,7 +182,7 @@ def setup(cfg: DictConfig):
     _check(cfg, scheme, specs, ranges)
     sampler, lo, hi = tu.sampler_of(ranges, follows, dtype)
     base = complete(values)
-    system = loop_from_cfg(cfg, scheme)
+    system = loop_from_cfg(cfg, scheme, block=_train_block(cfg, base, specs, ranges))
     # Concrete check of the extremes and the initial values before any compilation.
     init_vals = {s.knob: s.init for s in specs}
     probe = {k: jnp.stack([lo[k], hi[k]]) for k in sampler.knobs}
@@ -201,7 +225,7 @@ def evaluate_mode(cfg, S, out: Path):
     from fpjax import tune as tu
 
     dtype = S["dtype"]
-    key = _struct_key(cfg, S["scheme"], S["specs"], S["sampler"], dtype)
+    key = _struct_key(cfg, S["scheme"], S["specs"], S["sampler"], dtype) + (S["system"].block,)
     if key not in _CACHE:
         prob = _problem(cfg, S["system"], S["specs"], S["sampler"], dtype, cfg.T, cfg.tune.batch)
         _CACHE[key] = jax.jit(tu.objective_fn(prob))
@@ -261,7 +285,9 @@ def tune_mode(cfg, S, out: Path):
     key = jax.random.PRNGKey(int(cfg.tune.seed))
     base_arr = tu.base_arrays(S["train_base"], dtype)
     print(f"[tune] {S['scheme']}: {[s.knob for s in specs]} over {cfg.tune.batch} scenarios, "
-          f"T={cfg.T} s, dt={cfg.dt} s, {cfg.tune.risk}/{cfg.tune.cost}; compiling...", flush=True)
+          f"T={cfg.T} s, dt={cfg.dt} s, {cfg.tune.risk}/{cfg.tune.cost}, "
+          + (f"delay lines in blocks of {S['system'].block} steps" if S["system"].block
+             else "per-step delay lines") + "; compiling...", flush=True)
     t0 = time.perf_counter()
     nums0 = _nums(cfg, dtype, 1e300, 1.0)
     _, (_, J0, _) = tn.loss(tn.init().z, key, tu.Data(base_arr, nums0, S["lo"], S["hi"]))
