@@ -172,8 +172,10 @@ def time_roofline_chunked(S, steps, chunk):
     return time.perf_counter() - t0
 
 
-def gradient_cost(S, steps, ckpt):
-    system = loop("proposed", block=0)  # as fpjax-tune runs it (per-step delay lines)
+def gradient_cost(S, steps, ckpt, lines=None):
+    """Reverse mode through ``simulate`` vs the forward run; ``lines=0``: per-step delay lines
+    (otherwise block mode, as fpjax-tune runs when the delays allow)."""
+    system = loop("proposed", block=lines)
     P = jax_params(S)
     T = steps * DT
 
@@ -197,7 +199,7 @@ def gradient_cost(S, steps, ckpt):
             leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(g)]
             out["grad_finite"] = bool(all(np.all(np.isfinite(x)) for x in leaves))
     out["ratio"] = out["grad"]["run_s"] / out["forward"]["run_s"]
-    out.update(S=S, steps=steps, checkpoint_every=ckpt)
+    out.update(S=S, steps=steps, checkpoint_every=ckpt, block=system.block)
     return out
 
 
@@ -487,7 +489,8 @@ def main(quick=False):
                          "frac_roofline_marginal")})
     if not quick:
         print("[bench] gradient", flush=True)
-        res["gradient"] = gradient_cost(256, 1000, 100)
+        res["gradient"] = gradient_cost(256, 1024, 128)
+        res["gradient_per_step"] = gradient_cost(256, 1024, 128, lines=0)
         print("[bench] memory probes", flush=True)
         res["memory"] = [run_probe(["--memory", "100000", str(s), "256", "64"])
                          for s in (100, 400)]
@@ -664,11 +667,21 @@ def render(res):
     g = res.get("gradient")
     if g:
         add("## Gradient\n")
+        g0 = res.get("gradient_per_step")
+        lines = (f"delay lines in blocks of {g['block']} steps, as `fpjax-tune` trains when the "
+                 "delays allow (`sim.block=auto`)" if g.get("block") else "per-step delay lines")
         add(f"d mean(ISE) / d(kp, ki) by reverse mode through `simulate` with checkpoint_every="
-            f"{g['checkpoint_every']}, proposed, {g['S']} scenarios × {g['steps']} steps: one "
-            f"gradient step takes {g['grad']['run_s']:.2f} s against {g['forward']['run_s']:.2f}"
-            f" s for the forward run, **{g['ratio']:.1f} ×** (compile {g['grad']['compile_s']:.1f}"
-            f" s vs {g['forward']['compile_s']:.1f} s); gradient finite: {g['grad_finite']}.\n")
+            f"{g['checkpoint_every']}, proposed, {g['S']} scenarios × {g['steps']} steps, "
+            f"{lines}: one gradient step takes {g['grad']['run_s']:.2f} s against "
+            f"{g['forward']['run_s']:.2f} s for the forward run, **{g['ratio']:.1f} ×** (compile "
+            f"{g['grad']['compile_s']:.1f} s vs {g['forward']['compile_s']:.1f} s); gradient "
+            f"finite: {g['grad_finite']}."
+            + (f" On per-step delay lines (the first two sessions' engine, same run): "
+               f"{g0['grad']['run_s']:.2f} s against {g0['forward']['run_s']:.2f} s, "
+               f"{g0['ratio']:.1f} ×; block mode's gradient step is "
+               f"{g0['grad']['run_s'] / g['grad']['run_s']:.1f} × faster (every step's tap "
+               "becomes, in reverse, a scatter into the cotangent of the whole ring buffer; "
+               "in block mode one per block)." if g0 else "") + "\n")
     md = res.get("multi_device")
     add("## Multi-device\n")
     add("`fpjax.parallel.sharded_batch_simulator` splits the batch over a one-axis `Mesh` with "
