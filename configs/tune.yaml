@@ -44,7 +44,8 @@ tune:
   train_bound: null  # divergence bound while tuning (null: 1e100 in float64, 1e15 in float32)
   grad_mode: auto       # reverse (remat; auto) | forward (one JVP lane per knob: memory flat
                         # in T, cost grows with the number of knobs)
-  checkpoint_every: 0   # reverse mode: remat block in steps (0: auto, balancing the stored
+  checkpoint_every: 0   # reverse mode: remat block in steps (rounded to a multiple of the
+                        # delay block D in block mode; 0: auto, balancing the stored
                         # carries, which hold the delay buffers, against per-step residuals)
   scenario_chunk: 0     # >0: scenarios per checkpointed chunk (memory of one chunk at a time)
   log_every: 10

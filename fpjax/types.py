@@ -47,10 +47,10 @@ def _solve_small(A, B):
 def expm(M, max_squarings: int = 16):
     """``e^M`` of a small square matrix: scaling and squaring with the [13/13] Padé approximant
     (Higham 2005), the algorithm of ``scipy.linalg.expm`` and ``jax.scipy.linalg.expm`` at
-    their highest order, for every norm. Built from elementwise kernels only, so that a batch
-    of 10^3 small matrices (the discretisation of every scenario) costs microseconds, not
-    milliseconds: JAX's ``expm`` under ``vmap`` evaluates all five Padé orders and runs its
-    products as batched ``dot`` calls. Squarings: a static ``max_squarings`` (as JAX's), each
+    their highest order, for every norm. Built from elementwise kernels only: JAX's ``expm``
+    under ``vmap`` evaluates all five Padé orders and runs its products as batched ``dot``
+    calls, one tiny matrix at a time on XLA CPU; the loops' discretisation is 2-3x faster with
+    this one (benchmarks/limits.md). Squarings: a static ``max_squarings`` (as JAX's), each
     applied where needed; NaN beyond it (as JAX's). Reverse-differentiable (no traced bound).
     """
     q = M.shape[-1]

@@ -148,8 +148,8 @@ def _struct_key(cfg, scheme, specs, sampler, dtype):
 def _train_block(cfg, base, specs, ranges) -> int:
     """Delay lines in blocks while training (``sim.block``, auto by default; the same numbers
     as per-step lines): reverse mode then reads each block's delayed values as one slice
-    instead of scattering a cotangent into the ring buffers at every step (measured 7x faster
-    gradients, benchmarks/RESULTS.md). The block must fit every delay training can reach:
+    instead of scattering a cotangent into the ring buffers at every step (gradients measured
+    6-7x faster, benchmarks/RESULTS.md). The block must fit every delay training can reach:
     the configured ones, the low ends of the sampled ranges, and the lower bound of a tuned
     delay (an unbounded tuned delay: per-step lines)."""
     from fpjax.cli.common import resolve_block
