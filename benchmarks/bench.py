@@ -654,8 +654,9 @@ def render(res):
         full = res.get("memory_full")
         if full and "error" not in full:
             add(f"\nThe full run, made separately (`python benchmarks/bench.py --memory {full['S']} "
-                f"{full['steps']} {full['chunk']} {full['n_traj']}`, one device, recorded into "
-                f"results.json as `memory_full`): {full['S']:,} scenarios × {full['steps']:,} "
+                f"{full['steps']} {full['chunk']} {full['n_traj']} --record`, one device"
+                + (f", {full['when']}" if full.get("when") else "") + "; results.json's "
+                f"`memory_full`): {full['S']:,} scenarios × {full['steps']:,} "
                 f"steps ({full['S'] * full['steps']:.0e} scenario-steps, metrics for all, "
                 f"trajectory of {full['n_traj']} scenarios {full['trace_shape']}) in "
                 f"{full['seconds'] / 60:.1f} min, peak RSS **{full['peak_rss_mib']:.0f} MiB**"
@@ -777,6 +778,9 @@ if __name__ == "__main__":
     ap.add_argument("--both-cores", nargs=3, type=int, metavar=("S", "STEPS", "CHUNK"))
     ap.add_argument("--limits", default=str(HERE / "limits.md"),
                     help="markdown appended as 'What limits the rate' (kept by hand)")
+    ap.add_argument("--record", action="store_true",
+                    help="with --memory: store the probe in results.json as memory_full "
+                         "(the full 10^5 x 10^5 run) and re-render RESULTS.md")
     ap.add_argument("--render", action="store_true",
                     help="rewrite RESULTS.md from results.json (no measurement)")
     a = ap.parse_args()
@@ -787,13 +791,27 @@ if __name__ == "__main__":
             text += "\n" + Path(a.limits).read_text()
         write_results_md(text, HERE / "RESULTS.md")
     elif a.memory:
-        print(json.dumps(memory_probe(*a.memory)))
+        out = memory_probe(*a.memory)
+        print(json.dumps(out))
+        if a.record:
+            res = json.loads((HERE / "results.json").read_text())
+            res["memory_full"] = dict(out, machine=machine(), when=time.strftime("%Y-%m-%d"))
+            (HERE / "results.json").write_text(json.dumps(res, indent=1, default=float))
+            text = render(res)
+            if Path(a.limits).exists():
+                text += "\n" + Path(a.limits).read_text()
+            write_results_md(text, HERE / "RESULTS.md")
     elif a.scaling:
         print(json.dumps(scaling_probe(*a.scaling)))
     elif a.both_cores:
         print(json.dumps(both_cores_probe(*a.both_cores)))
     else:
         res = main(quick=a.quick)
+        prev = HERE / "results.json"
+        if not a.quick and prev.exists():  # the full 10^5 x 10^5 run is made separately
+            full = json.loads(prev.read_text()).get("memory_full")  # (--memory ... --record)
+            if full is not None:
+                res["memory_full"] = full
         text = render(res)
         lim = Path(a.limits)
         if lim.exists():
