@@ -770,6 +770,19 @@ def write_results_md(text, path):
     path.write_text(text.rstrip() + "\n\n" + "\n".join(keep))
 
 
+def report(res, limits):
+    """RESULTS.md's text: the rendered figures, then the hand-kept ``limits`` file."""
+    text = render(res)
+    if Path(limits).exists():
+        text += "\n" + Path(limits).read_text()
+    return text
+
+
+def save(res, limits):
+    (HERE / "results.json").write_text(json.dumps(res, indent=1, default=float))
+    write_results_md(report(res, limits), HERE / "RESULTS.md")
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="small sizes; writes nothing")
@@ -784,42 +797,28 @@ if __name__ == "__main__":
     ap.add_argument("--render", action="store_true",
                     help="rewrite RESULTS.md from results.json (no measurement)")
     a = ap.parse_args()
+    prev = HERE / "results.json"
     if a.render:
-        res = json.loads((HERE / "results.json").read_text())
-        text = render(res)
-        if Path(a.limits).exists():
-            text += "\n" + Path(a.limits).read_text()
-        write_results_md(text, HERE / "RESULTS.md")
+        write_results_md(report(json.loads(prev.read_text()), a.limits), HERE / "RESULTS.md")
     elif a.memory:
         out = memory_probe(*a.memory)
         print(json.dumps(out))
         if a.record:
-            res = json.loads((HERE / "results.json").read_text())
+            res = json.loads(prev.read_text())
             res["memory_full"] = dict(out, machine=machine(), when=time.strftime("%Y-%m-%d"))
-            (HERE / "results.json").write_text(json.dumps(res, indent=1, default=float))
-            text = render(res)
-            if Path(a.limits).exists():
-                text += "\n" + Path(a.limits).read_text()
-            write_results_md(text, HERE / "RESULTS.md")
+            save(res, a.limits)
     elif a.scaling:
         print(json.dumps(scaling_probe(*a.scaling)))
     elif a.both_cores:
         print(json.dumps(both_cores_probe(*a.both_cores)))
+    elif a.quick:
+        print(report(main(quick=True), a.limits))
     else:
-        res = main(quick=a.quick)
-        prev = HERE / "results.json"
-        if not a.quick and prev.exists():  # the full 10^5 x 10^5 run is made separately
-            full = json.loads(prev.read_text()).get("memory_full")  # (--memory ... --record)
+        res = main()
+        if prev.exists():  # the full 10^5 x 10^5 run is made separately (--memory ... --record)
+            full = json.loads(prev.read_text()).get("memory_full")
             if full is not None:
                 res["memory_full"] = full
-        text = render(res)
-        lim = Path(a.limits)
-        if lim.exists():
-            text += "\n" + lim.read_text()
-        if a.quick:
-            print(text)
-        else:
-            (HERE / "results.json").write_text(json.dumps(res, indent=1, default=float))
-            write_results_md(text, HERE / "RESULTS.md")
-            print(f"[bench] wrote {HERE / 'RESULTS.md'} and results.json "
-                  f"({res['total_s'] / 60:.1f} min)")
+        save(res, a.limits)
+        print(f"[bench] wrote {HERE / 'RESULTS.md'} and results.json "
+              f"({res['total_s'] / 60:.1f} min)")

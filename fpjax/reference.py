@@ -81,13 +81,12 @@ def reference3(p: RefParams, rs: RefShifts, t, ahead, back, sc=None):
     if sc is None:
         sc = phase(p, t)
     s, c = sc[0], sc[1]
-    level = lambda tau: _level(p, tau)  # noqa: E731
     s_a = s * rs.cos_ahead + c * rs.sin_ahead
     c_a = c * rs.cos_ahead - s * rs.sin_ahead
     s_b = s * rs.cos_back - c * rs.sin_back
     aw = p.amp * p.omega
-    return ((level(t) + p.amp * s, aw * c), (level(t + ahead) + p.amp * s_a, aw * c_a),
-            level(t - back) + p.amp * s_b)
+    return ((_level(p, t) + p.amp * s, aw * c), (_level(p, t + ahead) + p.amp * s_a, aw * c_a),
+            _level(p, t - back) + p.amp * s_b)
 
 
 def steps_reference(levels=(700.0, 300.0, 500.0), times=(30.0, 60.0), n: int = 1) -> RefParams:

@@ -138,9 +138,9 @@ def _train_bound(cfg, dtype):
     return 1.0e100 if dtype == jnp.float64 else 1.0e15
 
 
-def _struct_key(cfg, scheme, specs, sampler, dtype):
-    return (scheme, float(cfg.dt), float(cfg.T), float(cfg.h_max), int(cfg.controller.r),
-            str(cfg.controller.gain_rule), int(cfg.tune.batch), str(cfg.tune.cost),
+def _struct_key(cfg, scheme, specs, sampler, dtype, block):
+    return (scheme, int(block), float(cfg.dt), float(cfg.T), float(cfg.h_max),
+            int(cfg.controller.r), str(cfg.controller.gain_rule), int(cfg.tune.batch), str(cfg.tune.cost),
             str(cfg.tune.risk), int(cfg.tune.checkpoint_every), int(cfg.tune.scenario_chunk),
             str(dtype), tuple(s.knob for s in specs), sampler)
 
@@ -225,7 +225,7 @@ def evaluate_mode(cfg, S, out: Path):
     from fpjax import tune as tu
 
     dtype = S["dtype"]
-    key = _struct_key(cfg, S["scheme"], S["specs"], S["sampler"], dtype) + (S["system"].block,)
+    key = _struct_key(cfg, S["scheme"], S["specs"], S["sampler"], dtype, S["system"].block)
     if key not in _CACHE:
         prob = _problem(cfg, S["system"], S["specs"], S["sampler"], dtype, cfg.T, cfg.tune.batch)
         _CACHE[key] = jax.jit(tu.objective_fn(prob))
