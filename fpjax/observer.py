@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fpjax.types import expm_foh, expm_phi
+from fpjax.types import expm_foh, expm_phis
 
 GAIN_RULES = ("binomial", "factorial")
 
@@ -114,8 +114,7 @@ def disturbance_predictor(n: int, m: int, r: int, dt: float, rule: str = "binomi
         Nx = jnp.kron((c_next - c * c[0])[:, None], eye_n) - jnp.kron(c[:, None], A)
         Nu = -jnp.kron(c[:, None], B)
         E, Psi0, Psi1 = expm_foh(M, dt)
-        Eb, Gb = expm_phi(M, (1.0 - f_model) * dt)
-        _, Ga = expm_phi(M, f_model * dt)
+        (Eb, Gb), (_, Ga) = expm_phis(M, ((1.0 - f_model) * dt, f_model * dt))
         w = jnp.stack([h_model ** j / math.factorial(j) for j in range(r + 1)]).astype(dtype)
         return ObserverCoeffs(E, Psi0 @ Nx, Psi1 @ Nx, Eb @ Ga @ Nu, Gb @ Nu, c, w)
 

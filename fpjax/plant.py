@@ -20,7 +20,7 @@ from typing import Callable, NamedTuple
 import jax.numpy as jnp
 
 from fpjax.delay import delay_line, split_delay
-from fpjax.types import expm_phi
+from fpjax.types import expm_phis
 
 PHI_TAYLOR_ORDER = 14
 
@@ -100,10 +100,8 @@ def lti_plant(n: int, m: int, dt: float, capacity: int, varying_delay: bool = Fa
 
     def discretise(p: PlantParams) -> PlantCoeffs:
         At, Bt = p.A + p.dA, p.B + p.dB
-        Phi, Gam = expm_phi(At, dt)
         N, f = split_delay(p.h, dt)
-        Eb, Gb_ = expm_phi(At, (1.0 - f) * dt)
-        _, Ga_ = expm_phi(At, f * dt)
+        (Phi, Gam), (Eb, Gb_), (_, Ga_) = expm_phis(At, (dt, (1.0 - f) * dt, f * dt))
         Gb = Gb_ @ Bt
         Ga = Eb @ Ga_ @ Bt
         return PlantCoeffs(At, Bt, Phi, Gam, Ga, Gb, N, f, Gam @ p.d)

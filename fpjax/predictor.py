@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from fpjax.delay import delay_line, split_delay
 from fpjax.observer import (ObserverCoeffs, ObserverParams, disturbance_predictor,
                             make_observer, mv)
-from fpjax.types import expm_phi
+from fpjax.types import expm_phi, expm_phis
 
 class KindFacts(NamedTuple):
     disturbance: bool  # predicts the disturbance (the prediction adds d̂1 to B u)
@@ -116,11 +116,8 @@ def predictor(kind: str, n: int, m: int, dt: float, capacity: int, *, r: int = 2
 
     def discretise(model: ModelParams, op: ObserverParams, u_hist, x0) -> PredictorCoeffs:
         A, B = model.A, model.B
-        Phi, Gam = expm_phi(A, dt)
         N, f = split_delay(model.h, dt)
-        eN, GN = expm_phi(A, N * dt)
-        _, Gf = expm_phi(A, f * dt)
-        eAh, Gh = expm_phi(A, model.h)
+        (Phi, Gam), (eN, GN), (_, Gf), (eAh, Gh) = expm_phis(A, (dt, N * dt, f * dt, model.h))
         Bu = B @ u_hist
         co = obs.discretise(op, A, B, model.h, f) if uses_obs else ()
         return PredictorCoeffs(eAh, Phi, Gam, eN @ Gam, eN @ Gf, B, N, f, GN @ Bu,
@@ -253,11 +250,8 @@ def predictor_tv(kind: str, n: int, m: int, dt: float, capacity: int, *, r: int 
 
     def discretise(model: ModelParams, op: ObserverParams, u_hist, x0) -> TVPredictorCoeffs:
         A, B = model.A, model.B
-        Phi, Gam = expm_phi(A, dt)
-        Pinv, _ = expm_phi(A, -dt)
         N, f = split_delay(model.h, dt)
-        eN, GN = expm_phi(A, N * dt)
-        eAh, Gh = expm_phi(A, model.h)
+        (Phi, Gam), (Pinv, _), (eN, GN), (eAh, Gh) = expm_phis(A, (dt, -dt, N * dt, model.h))
         Bu = B @ u_hist
         if uses_obs:
             co = obs.discretise(op, A, B, model.h, f)

@@ -85,6 +85,7 @@ perturbed (:func:`unmoved`). What limits it:
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -181,16 +182,23 @@ def perturbation(state) -> list:
     deterministic standard-normal draw for every scenario; zero on exogenous leaves."""
     leaves = jax.tree_util.tree_leaves(state)
     exo = _exogenous_ids(state)
-    key = jax.random.PRNGKey(20261216)
     out = []
     for j, i in enumerate(float_leaves(state)):
         a = leaves[i]
         if id(a) in exo:
             out.append(jnp.zeros_like(a))
         else:
-            out.append(jax.random.normal(jax.random.fold_in(key, j), jnp.shape(a),
-                                         jnp.result_type(a)))
+            out.append(_draw(j, tuple(jnp.shape(a)), jnp.dtype(jnp.result_type(a)).name))
     return out
+
+
+@functools.lru_cache(maxsize=512)
+def _draw(j: int, shape: tuple, dtype: str):
+    """The ``j``-th leaf's standard-normal draw, computed once, outside any trace (a constant
+    of the compiled programs, not a random-number kernel in each of them)."""
+    with jax.ensure_compile_time_eval():
+        key = jax.random.fold_in(jax.random.PRNGKey(20261216), j)
+        return jax.random.normal(key, shape, jnp.dtype(dtype))
 
 
 def perturbed(state):

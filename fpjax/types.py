@@ -89,6 +89,18 @@ def expm_phi(A, s):
     return E[:n, :n], E[:n, n:]
 
 
+def expm_phis(A, ss):
+    """:func:`expm_phi` of one ``A`` at several horizons ``ss`` (a sequence of scalars) as one
+    batched :func:`expm`: the same numbers bit for bit, one exponential's program compiled
+    instead of ``len(ss)``. Returns a tuple of ``(e^{A s}, ∫_0^s e^{A τ} dτ)`` pairs."""
+    n = A.shape[0]
+    M = jnp.zeros((2 * n, 2 * n), A.dtype)
+    M = M.at[:n, :n].set(A).at[:n, n:].set(jnp.eye(n, dtype=A.dtype))
+    s = jnp.stack([jnp.asarray(v, A.dtype) for v in ss])
+    E = jax.vmap(lambda v: expm(M * v))(s)
+    return tuple((E[i, :n, :n], E[i, :n, n:]) for i in range(len(ss)))
+
+
 def expm_foh(M, s):
     """``(e^{M s}, Ψ0, Ψ1)`` with ``Ψ0 = ∫_0^s e^{M(s-σ)} dσ`` and ``Ψ1 = ∫_0^s e^{M(s-σ)} σ/s dσ``.
 
