@@ -32,6 +32,15 @@ if _HAS_YNN and "xla_cpu_experimental_ynn_fusion_type" not in _os.environ.get("X
     _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "")
                                 + " --xla_cpu_experimental_ynn_fusion_type=").strip()
 
+# XLA CPU's newer MLIR fusion emitters take about twice as long to compile fpjax's programs (the
+# discretisation's small matrix kernels, the loop's step) as its classic elemental emitters, and
+# run them no faster (the project's benchmarks measure both); the classic ones are used unless
+# XLA_FLAGS already chooses (``--xla_cpu_use_fusion_emitters=true``). The two may round a
+# multiply-add differently (results agree to the last bits, not always bit for bit).
+if "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", ""):
+    _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "")
+                                + " --xla_cpu_use_fusion_emitters=false").strip()
+
 import jax as _jax  # noqa: E402
 
 if _os.environ.get("FPJAX_X64", "1") != "0":

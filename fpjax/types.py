@@ -31,17 +31,32 @@ def _mm(a, b):
 
 def _solve_small(A, B):
     """``A⁻¹ B`` for a small square ``A`` by Gauss-Jordan elimination with partial pivoting,
-    unrolled over the (static) size, elementwise only (no LAPACK call per matrix)."""
+    elementwise only (no LAPACK call per matrix): unrolled over the (static) size up to
+    :data:`_UNROLL`, a ``fori_loop`` over the columns beyond (the same operations, one
+    column's program compiled instead of ``q``)."""
     q = A.shape[-1]
     M = jnp.concatenate([A, B], axis=-1)
     rows = jnp.arange(q)
-    for j in range(q):
-        p = jnp.argmax(jnp.where(rows >= j, jnp.abs(M[:, j]), -1.0))
-        rj, rp = M[j], jnp.sum(jnp.where((rows == p)[:, None], M, 0.0), axis=0)
+
+    def column(j, M):
+        col = jax.lax.dynamic_index_in_dim(M, j, axis=1, keepdims=False)
+        p = jnp.argmax(jnp.where(rows >= j, jnp.abs(col), -1.0))
+        rj = jax.lax.dynamic_index_in_dim(M, j, axis=0, keepdims=False)
+        rp = jnp.sum(jnp.where((rows == p)[:, None], M, 0.0), axis=0)
         M = jnp.where((rows == j)[:, None], rp[None], jnp.where((rows == p)[:, None], rj[None], M))
-        pivot_row = (M[j] / M[j, j])[None]
-        M = jnp.where((rows == j)[:, None], pivot_row, M - M[:, j:j + 1] * pivot_row)
+        mj = jax.lax.dynamic_index_in_dim(M, j, axis=0, keepdims=False)
+        pivot_row = (mj / mj[j])[None]
+        colj = jax.lax.dynamic_slice_in_dim(M, j, 1, axis=1)
+        return jnp.where((rows == j)[:, None], pivot_row, M - colj * pivot_row)
+
+    if q > _UNROLL:
+        return jax.lax.fori_loop(0, q, column, M)[:, q:]
+    for j in range(q):
+        M = column(j, M)
     return M[:, q:]
+
+
+_UNROLL = 3
 
 
 def expm(M, max_squarings: int = 16):
