@@ -545,10 +545,11 @@ def make_params(values, dtype=jnp.float64) -> UAVParams:
 
 
 def make_batch(columns, dtype=jnp.float64) -> UAVParams:
-    """Batched params from knob columns ((S,) arrays or scalars, broadcast)."""
-    S = max([np.shape(v)[0] for v in columns.values() if np.ndim(v) >= 1] or [1])
-    cols = {k: jnp.broadcast_to(jnp.asarray(v, dtype), (S,)) for k, v in columns.items()}
-    return jax.vmap(lambda c: make_params(c, dtype))(cols)
+    """Batched params from knob columns ((S,) arrays or scalars, broadcast): the UAV family's
+    :meth:`~fpjax.families.base.Family.make_batch`."""
+    from fpjax.families.uav import FAMILY
+
+    return FAMILY.make_batch(columns, dtype)
 
 
 def uav_params(dtype=jnp.float64, **overrides) -> UAVParams:

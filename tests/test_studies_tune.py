@@ -126,8 +126,8 @@ def test_varying_delay_knobs_reach_the_tuning_batch(tmp_path):
     import jax
 
     cols = tu.sample_columns(P["sampler"], jax.random.PRNGKey(0), 3, P["lo"], P["hi"])
-    batch = st.batch_builder(P["family"])({**tu.base_arrays(P["train_base"]), **cols},
-                                          P["dtype"])
+    batch = P["family"].make_batch({**tu.base_arrays(P["train_base"]), **cols},
+                                   P["dtype"])
     assert np.allclose(np.asarray(batch.delay_profile.amp), 0.15)
     assert np.allclose(np.asarray(batch.delay_profile.period), 3.0)
     assert np.all(np.asarray(batch.delay_profile.key)[:, 1] == 7)

@@ -197,12 +197,25 @@ class Family:
         raise NotImplementedError(f"plant family {self.name} defines no make_params")
 
     def make_batch(self, columns: Mapping, dtype=jnp.float64):
+        """Batched params from knob columns, then ``vmap(make_params)``: a scalar knob as an
+        ``(S,)`` array or a scalar (broadcast), a vector knob as ``(S, L)`` or ``(L,)``
+        (broadcast); seeds as ``uint32``, every other column as ``dtype``."""
         import jax
 
-        return jax.vmap(lambda c: self.make_params(c, dtype))(
-            {k: jnp.asarray(v, jnp.uint32 if self.table.get(k) is not None
-                            and self.table[k].kind == "seed" else dtype)
-             for k, v in columns.items()})
+        kinds = {k.name: k.kind for k in self.table}
+        S = 1
+        for k, v in columns.items():
+            shp = np.shape(v)
+            if len(shp) >= (2 if kinds.get(k) == "vector" else 1):
+                S = max(S, shp[0])
+        cols = {}
+        for k, v in columns.items():
+            v = jnp.asarray(v, jnp.uint32 if kinds.get(k) == "seed" else dtype)
+            if kinds.get(k) == "vector":
+                cols[k] = jnp.broadcast_to(v, (S,) + v.shape[-1:]) if v.ndim == 1 else v
+            else:
+                cols[k] = jnp.broadcast_to(v, (S,))
+        return jax.vmap(lambda c: self.make_params(c, dtype))(cols)
 
     def system(self, scheme: str, structure: Mapping, block: int = 0):
         raise NotImplementedError(f"plant family {self.name} defines no system")

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from typing import Mapping
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -177,27 +176,6 @@ def make_params(values: Mapping, dtype=jnp.float64) -> Params:
                   g("sim.tail_fraction"), dp, ep)
 
 
-def make_batch(columns: Mapping, dtype=jnp.float64) -> Params:
-    """Batched Params from columns: scalar knobs as (S,) arrays (or scalars, broadcast),
-    vector knobs as (S, L) or (L,) arrays."""
-    S = 1
-    for k, v in columns.items():
-        shp = jnp.shape(v)
-        if k in SCALAR_KNOBS and len(shp) >= 1:
-            S = max(S, shp[0])
-        if k in VECTOR_KNOBS and len(shp) == 2:
-            S = max(S, shp[0])
-    cols = {}
-    for k, v in columns.items():
-        v = jnp.asarray(v, jnp.uint32 if k == "plant.delay.seed" else dtype)
-        if k in VECTOR_KNOBS:
-            v = jnp.broadcast_to(v, (S,) + v.shape[-1:]) if v.ndim == 1 else v
-        else:
-            v = jnp.broadcast_to(v, (S,))
-        cols[k] = v
-    return jax.vmap(lambda c: make_params(c, dtype))(cols)
-
-
 class ScalarFamily(Family):
     """Scalar LTI plants (the DC motor of Table II and its kin); every scheme."""
 
@@ -282,3 +260,9 @@ FT_NAMES = {"observer.L": "controller.ft.L", "observer.eps": "controller.ft.eps"
             "observer.lam": "controller.ft.lam", "r": "controller.r"}
 
 FAMILY = ScalarFamily()
+
+
+def make_batch(columns: Mapping, dtype=jnp.float64) -> Params:
+    """Batched Params from columns (:meth:`fpjax.families.base.Family.make_batch`): scalar
+    knobs as (S,) arrays (or scalars, broadcast), vector knobs as (S, L) or (L,) arrays."""
+    return FAMILY.make_batch(columns, dtype)

@@ -344,37 +344,6 @@ def _not_here(family, knob: str) -> str:
             + (", structural" if k.structural else "") + " setting)")
 
 
-def batch_builder(family) -> Callable:
-    """``columns -> batched params`` for ``family``: every column broadcast to the batch (scalar
-    knobs to ``(S,)``, vector knobs to ``(S, L)``), then ``vmap(family.make_params)``."""
-    if family.name == "scalar":
-        from fpjax.families.scalar import make_batch
-
-        return make_batch
-
-    def make_batch(columns, dtype):
-        import jax
-        import jax.numpy as jnp
-
-        kinds = {k.name: k.kind for k in family.table}
-        S = 1
-        for k, v in columns.items():
-            shp = jnp.shape(v)
-            if (kinds.get(k) == "vector" and len(shp) == 2) or (kinds.get(k) != "vector"
-                                                                and len(shp) >= 1):
-                S = max(S, shp[0])
-        cols = {}
-        for k, v in columns.items():
-            v = jnp.asarray(v, jnp.uint32 if kinds.get(k) == "seed" else dtype)
-            if kinds.get(k) == "vector":
-                cols[k] = jnp.broadcast_to(v, (S,) + v.shape[-1:]) if v.ndim == 1 else v
-            else:
-                cols[k] = jnp.broadcast_to(v, (S,))
-        return jax.vmap(lambda c: family.make_params(c, dtype))(cols)
-
-    return make_batch
-
-
 def _observer_use(family, scheme: str, structure: Mapping) -> str:
     """``"sanz"`` / ``"finite_time"``: the disturbance predictor the loop runs; ``""``: none."""
     from fpjax import schemes
@@ -590,7 +559,7 @@ def prepare(spec: TuneSpec, names: Mapping | None = None) -> dict:
     block = _train_block(st["block"], dt, base, specs, ranges, structure, n)
     system = family.system(scheme, structure, block=block)
     # the family's batches, in training and held out
-    make_batch = batch_builder(family)
+    make_batch = family.make_batch
     init_vals = {s.knob: s.init for s in specs}
     # Concrete check of the ends of the ranges and of the initial values before compiling.
     probe = {k: jnp.stack([lo[k], hi[k]]) for k in sampler.knobs}
@@ -719,7 +688,7 @@ def _held_out(P, value_sets, log=None):
     cols = tu.sample_columns(P["sampler"], jax.random.PRNGKey(ev["seed"]), ev["n"], P["lo"],
                              P["hi"], dtype)
     base = tu.base_arrays(P["base"], dtype)
-    build = P["make_batch"] or batch_builder(family)
+    build = P["make_batch"] or family.make_batch
     for vals in value_sets:
         family.check_params(build({**base, **cols, **{k: jnp.asarray(v, dtype)
                                                       for k, v in vals.items()}}, dtype),
