@@ -22,6 +22,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fpjax import uav  # noqa: E402
+from fpjax.families.uav import make_batch as uav_make_batch  # noqa: E402
 from fpjax.batch import simulator as batch_simulator, run_in_chunks  # noqa: E402
 from fpjax.simulate import simulate  # noqa: E402
 from fpjax.validate import block_for, capacity_for  # noqa: E402
@@ -59,7 +60,7 @@ def main():
         lines.append(f"| {scheme}, 1 scenario | {first:.2f} | {run:.3f} | {steps / run:.3g} | "
                      f"{rms} |")
     hs = np.linspace(0.0, 1.5, a.batch)
-    batch = uav.make_batch({**uav.DEFAULTS, "plant.h": hs})
+    batch = uav_make_batch({**uav.DEFAULTS, "plant.h": hs})
     for scheme in ("proposed", "sanz2017"):
         loop = uav.uav_loop(scheme, dt=dt, capacity=cap)
         fn = batch_simulator(loop, T)
@@ -82,7 +83,7 @@ def main():
     # block-mode delay lines (plant and controller) where every delay allows them
     hs2 = np.linspace(0.5, 1.5, a.batch)
     D = block_for(0.5, dt)
-    batch2 = uav.make_batch({**uav.DEFAULTS, "plant.h": hs2})
+    batch2 = uav_make_batch({**uav.DEFAULTS, "plant.h": hs2})
     for blk in (0, D):
         try:
             loop = uav.uav_loop("proposed", dt=dt, capacity=cap, block=blk)

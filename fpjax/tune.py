@@ -24,11 +24,12 @@ Pure JAX + optax (no Hydra). The pieces:
 - :func:`evaluate` — held-out Monte-Carlo metrics of given knob values.
 
 Any plant family tunes the same way: :class:`Problem` takes the family's batch constructor
-(``make_batch``, knob columns → batched params; default :func:`fpjax.scenarios.make_batch`) and
-:func:`check_specs` / :func:`sampler_of` its knob names (``knobs``; default the scalar
-family's). The UAV: ``system=fpjax.uav.uav_loop(...)``, ``make_batch=fpjax.uav.make_batch``,
-``knobs=fpjax.uav.KNOBS`` (its gains ``plant.control.k1p`` ... ``k2d``, ``rate_ff``,
-``rate_tau``; its observer ``controller.p0``), base values from :func:`fpjax.uav.complete`.
+(``make_batch``, knob columns → batched params; default
+:func:`fpjax.families.scalar.make_batch`) and :func:`check_specs` / :func:`sampler_of` its knob
+names (``knobs``; default the scalar family's). The UAV: ``system=fpjax.uav.uav_loop(...)``,
+``make_batch=fpjax.families.uav.make_batch``, ``knobs=fpjax.uav.KNOBS`` (its gains
+``plant.control.k1p`` ... ``k2d``, ``rate_ff``, ``rate_tau``; its observer ``controller.p0``),
+base values from :func:`fpjax.uav.complete`.
 
 Barrier design. During tuning the divergence bound is raised (``train_bound``, default 1e100
 in float64): an unstable loop then simply accumulates an exponentially growing ISE, and the soft
@@ -213,7 +214,7 @@ def base_arrays(values: Mapping, dtype=jnp.float64) -> dict:
 def build_batch(base: Mapping, sampled: Mapping, tuned: Mapping, dtype=jnp.float64,
                 make_batch: Callable | None = None):
     """Batched Params: base values, overridden by sampled columns, overridden by tuned values,
-    through the family's ``make_batch`` (default :func:`fpjax.scenarios.make_batch`)."""
+    through the family's ``make_batch`` (default :func:`fpjax.families.scalar.make_batch`)."""
     cols = dict(base)
     cols.update(sampled)
     cols.update(tuned)

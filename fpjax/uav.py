@@ -50,7 +50,8 @@ delay lines of :mod:`fpjax.delay` (block mode available), the RK4 plant of
 :mod:`fpjax.nonlinear`, the observers of :mod:`fpjax.observer` and the one
 :func:`fpjax.closed_loop.freeze_state`. :func:`fpjax.simulate.simulate` /
 :func:`fpjax.simulate.simulate_batch` run it (metrics on the position, σ from a tangent), and
-:mod:`fpjax.tune` tunes its gains (``make_batch=make_batch``, ``knobs=KNOBS``).
+:mod:`fpjax.tune` tunes its gains (``make_batch=fpjax.families.uav.make_batch``,
+``knobs=KNOBS``).
 """
 from __future__ import annotations
 
@@ -542,14 +543,6 @@ def make_params(values, dtype=jnp.float64) -> UAVParams:
     return UAVParams(plant, hm, grav, gains, obs, ref,
                      g(ct + "rate_ff"), g(ct + "rate_tau"), g("sim.bound"),
                      g("sim.tail_fraction"))
-
-
-def make_batch(columns, dtype=jnp.float64) -> UAVParams:
-    """Batched params from knob columns ((S,) arrays or scalars, broadcast): the UAV family's
-    :meth:`~fpjax.families.base.Family.make_batch`."""
-    from fpjax.families.uav import FAMILY
-
-    return FAMILY.make_batch(columns, dtype)
 
 
 def uav_params(dtype=jnp.float64, **overrides) -> UAVParams:

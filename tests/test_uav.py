@@ -14,6 +14,7 @@ from fpjax.predictor import ModelParams, predictor
 from fpjax.simulate import simulate
 from fpjax.observer import ObserverParams
 from fpjax.validate import FpjaxInputError, capacity_for
+from fpjax.families.uav import make_batch as uav_make_batch
 
 DT = 0.01
 CAP = capacity_for(2.0, DT)
@@ -161,14 +162,15 @@ def test_proposed_tracks_figure_eight_far_better_than_baseline():
 BATCH_SCRIPT = """
 import json, numpy as np
 from fpjax import uav
+from fpjax.families.uav import make_batch as uav_make_batch
 from fpjax.batch import simulator as batch_simulator
 from fpjax.validate import capacity_for
 loop = uav.uav_loop("proposed", dt=0.01, capacity=capacity_for(2.0, 0.01))
 fn = batch_simulator(loop, 2.0)
 hs = np.linspace(0.0, 1.5, 1000)
-m1 = fn(uav.make_batch({**uav.DEFAULTS, "plant.h": hs}))[0]
-m2 = fn(uav.make_batch({**uav.DEFAULTS, "plant.h": hs[::-1] * 0.9}))[0]
-one = fn(uav.make_batch({**uav.DEFAULTS, "plant.h": np.full(1000, hs[500] * 0.9)}))[0]
+m1 = fn(uav_make_batch({**uav.DEFAULTS, "plant.h": hs}))[0]
+m2 = fn(uav_make_batch({**uav.DEFAULTS, "plant.h": hs[::-1] * 0.9}))[0]
+one = fn(uav_make_batch({**uav.DEFAULTS, "plant.h": np.full(1000, hs[500] * 0.9)}))[0]
 print(json.dumps({"cache": fn._cache_size(), "iae1": np.asarray(m1.iae).tolist(),
                   "iae2": np.asarray(m2.iae).tolist(), "one": np.asarray(one.iae)[0].tolist()}))
 """
@@ -265,7 +267,7 @@ def test_uav_is_a_closed_loop_and_block_mode_lines_match_per_step():
     blk = uav.uav_loop("proposed", dt=DT, capacity=CAP, block=D)
     assert isinstance(blk, ClosedLoop) and blk.freeze is freeze_state and blk.block == D
     assert blk.n_out == 3 and not blk.linear
-    p = uav.make_batch({**uav.DEFAULTS, "plant.h": np.array([0.5, 0.735]),
+    p = uav_make_batch({**uav.DEFAULTS, "plant.h": np.array([0.5, 0.735]),
                         "controller.h": np.array([0.5, 0.7])})
     uav.check_uav_params(p, dt=DT, capacity=CAP, block=D)
 
@@ -297,7 +299,7 @@ def test_uav_gains_tune_through_the_library_tuner():
         tu.check_specs((tu.ParamSpec("controller.kp", 1.0),), knobs=uav.KNOBS)
     sampler, lo, hi = tu.sampler_of({"plant.h": (0.3, 0.5)}, knobs=uav.KNOBS)
     base = tu.base_arrays({**uav.complete({}), "sim.bound": 1e100})
-    prob = tu.Problem(loop, specs, sampler, T=4.0, batch=2, make_batch=uav.make_batch)
+    prob = tu.Problem(loop, specs, sampler, T=4.0, batch=2, make_batch=uav_make_batch)
     data = tu.Data(base, tu.objective_nums(), lo, hi)
     opt = tu.make_optimizer("adam", 0.1)
     tn = tu.tuner(prob, opt)

@@ -122,3 +122,9 @@ class UAVFamily(Family):
 
 
 FAMILY = UAVFamily()
+
+
+def make_batch(columns: Mapping, dtype=jnp.float64):
+    """Batched UAV params from knob columns ((S,) arrays or scalars, broadcast):
+    :meth:`fpjax.families.base.Family.make_batch` of the UAV family."""
+    return FAMILY.make_batch(columns, dtype)
