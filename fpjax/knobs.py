@@ -19,13 +19,12 @@ columns alike.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from fpjax.validate import FpjaxInputError
+from fpjax.validate import FpjaxInputError, whole_number  # noqa: F401  (re-exported)
 
 KINDS = ("float", "int", "bool", "vector", "choice", "seed")
 
@@ -179,22 +178,6 @@ class Knob:
         if np.any(bad):
             shown = value if np.ndim(value) == 0 else np.asarray(arr)[bad].ravel()[0]
             raise self.error(shown, f"must be {self._range_text()}", where)
-
-
-def whole_number(value):
-    """An integer, or None (``2.5``, ``True``, ``"abc"``, ``nan`` are not)."""
-    if isinstance(value, (bool, np.bool_)):
-        return None
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return int(value) if math.isfinite(value) and float(value).is_integer() else None
-    if isinstance(value, str):
-        try:
-            return int(value.strip())
-        except ValueError:
-            return None
-    return None
 
 
 def _num(v) -> str:

@@ -20,6 +20,22 @@ class FpjaxInputError(ValueError):
     """Bad input: the message names the setting and the fix."""
 
 
+def whole_number(value):
+    """An integer, or None (``2.5``, ``True``, ``"abc"``, ``nan`` are not)."""
+    if isinstance(value, (bool, np.bool_)):
+        return None
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return int(value) if math.isfinite(value) and float(value).is_integer() else None
+    if isinstance(value, str):
+        try:
+            return int(value.strip())
+        except ValueError:
+            return None
+    return None
+
+
 def check_positive(name: str, value, hint: str = ""):
     v = float(value)
     if not math.isfinite(v) or v <= 0:
@@ -56,6 +72,33 @@ def check_block(block: int, h, *, dt: float, key: str = "plant.h",
             f"{block_key}={block} needs every delay >= (block + 1) dt = {(block + 1) * dt:g} s, "
             f"but {key} = {h_min:g} s: set {block_key}={fit} (or {block_key}=auto, or 0 for "
             "per-step delay lines)")
+
+
+def resolve_block(block, delays, *, dt: float, varying: bool = False, estimator: bool = False,
+                  key: str = "sim.block") -> int:
+    """The delay block of a batch (0: per-step delay lines). ``block="auto"`` picks the longest
+    block the shortest of ``delays`` (setting name -> array of the batch's true or model
+    delays) allows (:func:`block_for`), 0 with a time-varying delay (``varying``), an online
+    delay estimator (``estimator``) or no delays; a whole number ``>= 0`` is checked against
+    them (:func:`check_block`). ``key`` names the setting in messages."""
+    delays = dict(delays or {})
+    if str(block) == "auto":
+        if varying or estimator or not delays:
+            return 0
+        return block_for(min(float(np.min(v)) for v in delays.values()), dt)
+    b = whole_number(block)
+    if b is None or b < 0:
+        raise FpjaxInputError(f"{key}={block!r} must be auto or a whole number >= 0")
+    if b > 1 and varying:
+        raise FpjaxInputError(f"{key} needs a constant delay: set {key}=0 (or auto) with a "
+                              "time-varying delay (plant.delay.varying=true)")
+    if b > 1 and estimator:
+        raise FpjaxInputError(f"{key} needs a constant model delay: set {key}=0 (or auto) "
+                              "with an estimator")
+    if delays and b > 1:  # name the shortest delay, whose block the message suggests
+        k = min(delays, key=lambda k: float(np.min(delays[k])))
+        check_block(b, delays[k], dt=dt, key=k, block_key=key)
+    return b if b > 1 else 0
 
 
 def check_delay(key: str, h, *, dt: float, capacity: int, h_max_key: str = "h_max",

@@ -13,7 +13,6 @@ import sys
 from typing import Any
 
 import jax.numpy as jnp
-import numpy as np
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from fpjax.observer import DISTURBANCE_METHODS, GAIN_RULES
@@ -154,34 +153,14 @@ def observer_check_kw(cfg: DictConfig, controller: DictConfig | None = None) -> 
 
 
 def resolve_block(cfg: DictConfig, columns: dict) -> int:
-    """``sim.block`` for a batch: ``auto`` (the default) picks the longest block the batch's
-    shortest true or model delay allows (:func:`fpjax.validate.block_for`), 0 with a
-    time-varying delay; an integer is checked against the delays before compiling."""
-    from fpjax.validate import block_for, check_block
+    """``sim.block`` for a batch (:func:`fpjax.validate.resolve_block` on the config's
+    ``sim.block``, default ``auto``, and the batch's ``plant.h`` / ``controller.h``)."""
+    from fpjax.validate import resolve_block as resolve
 
-    raw = cfg.get("sim", {}).get("block", "auto")
-    dt = float(cfg.dt)
-    hs = {k: columns[k] for k in ("plant.h", "controller.h") if k in columns}
-    if str(raw) == "auto":
-        if varying_delay(cfg) or estimator_name(cfg) != "none" or not hs:
-            return 0
-        return block_for(min(float(np.min(v)) for v in hs.values()), dt)
-    try:
-        block = int(raw)
-    except (TypeError, ValueError):
-        raise FpjaxInputError(f"sim.block={raw!r} must be auto or an integer >= 0") from None
-    if block < 0:
-        raise FpjaxInputError(f"sim.block={block} must be auto or an integer >= 0")
-    if block > 1 and varying_delay(cfg):
-        raise FpjaxInputError("sim.block needs a constant delay: set sim.block=0 (or auto) "
-                              "with plant.delay.varying=true")
-    if block > 1 and estimator_name(cfg) != "none":
-        raise FpjaxInputError("sim.block needs a constant model delay: set sim.block=0 (or "
-                              "auto) with an estimator")
-    if hs and block > 1:  # name the shortest delay, whose block the message suggests
-        key = min(hs, key=lambda k: float(np.min(hs[k])))
-        check_block(block, hs[key], dt=dt, key=key)
-    return block if block > 1 else 0
+    return resolve(cfg.get("sim", {}).get("block", "auto"),
+                   {k: columns[k] for k in ("plant.h", "controller.h") if k in columns},
+                   dt=float(cfg.dt), varying=varying_delay(cfg),
+                   estimator=estimator_name(cfg) != "none", key="sim.block")
 
 
 # config keys that are not knobs but are read by the CLIs

@@ -461,30 +461,6 @@ def _ranges(spec, family, structure, n) -> dict:
     return out
 
 
-def _resolve_block(raw, dt, hs, structure, n) -> int:
-    """Delay lines in blocks: ``auto`` (0 with a time-varying delay or an estimator); an
-    integer is checked against every delay training can reach."""
-    from fpjax.validate import block_for, check_block
-
-    varying = bool(structure.get("plant.delay.varying", False))
-    estimator = str(structure.get("estimator.name", "none")) != "none"
-    if str(raw) == "auto":
-        if varying or estimator or not hs:
-            return 0
-        return block_for(min(float(np.min(v)) for v in hs.values()), dt)
-    block = int(raw)
-    if block > 1 and varying:
-        raise FpjaxInputError(f"{n['block']} needs a constant delay: set {n['block']}=0 (or "
-                              "auto) with a time-varying delay")
-    if block > 1 and estimator:
-        raise FpjaxInputError(f"{n['block']} needs a constant model delay: set {n['block']}=0 "
-                              "(or auto) with an estimator")
-    if hs and block > 1:
-        key = min(hs, key=lambda k: float(np.min(hs[k])))
-        check_block(block, hs[key], dt=dt, key=key, block_key=n["block"])
-    return block if block > 1 else 0
-
-
 def _train_block(raw, dt, base, specs, ranges, structure, n) -> int:
     """The block must fit every delay training can reach: the base ones, the low ends of the
     sampled ranges, and the lower bound of a tuned delay (an unbounded tuned delay: per-step
@@ -501,7 +477,12 @@ def _train_block(raw, dt, base, specs, ranges, structure, n) -> int:
                 vals += [float(s.low), float(s.init)]
         if vals:
             hs[k] = np.asarray(vals)
-    return _resolve_block(raw, dt, hs, structure, n)
+    from fpjax.validate import resolve_block
+
+    return resolve_block(raw, hs, dt=dt,
+                         varying=bool(structure.get("plant.delay.varying", False)),
+                         estimator=str(structure.get("estimator.name", "none")) != "none",
+                         key=n["block"])
 
 
 # ------------------------------------------------------------------------------------------

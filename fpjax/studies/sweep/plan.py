@@ -44,7 +44,7 @@ from fpjax import families
 from fpjax.knobs import whole_number as _whole
 from fpjax.studies.sweep import axes as sw
 from fpjax.studies.sweep.tables import resolve_metric
-from fpjax.validate import FpjaxInputError, block_for, check_block, check_horizon
+from fpjax.validate import FpjaxInputError, check_horizon, resolve_block
 
 # A study larger than this is refused before its columns are built (10^8 float64 rows of one
 # knob already take 800 MB, and every part of a split study builds all of them): use fewer
@@ -234,29 +234,6 @@ def _devices(want, key: str) -> int:
     return k
 
 
-def _resolve_block(block, structure: Mapping, cols: Mapping, dt: float, key: str) -> int:
-    """Delay lines in block mode: ``auto`` picks the longest block the batch's shortest true or
-    model delay allows (:func:`fpjax.validate.block_for`; 0 with a time-varying delay or an
-    estimator); an integer is checked against the delays."""
-    varying = bool(structure.get("plant.delay.varying", False))
-    est = str(structure.get("estimator.name", "none")) != "none"
-    hs = {k: cols[k] for k in ("plant.h", "controller.h") if k in cols}
-    if block == "auto":
-        if varying or est or not hs:
-            return 0
-        return block_for(min(float(np.min(v)) for v in hs.values()), dt)
-    if block > 1 and varying:
-        raise FpjaxInputError(f"{key} needs a constant delay: set {key}=0 (or auto) with "
-                              "plant.delay.varying=true")
-    if block > 1 and est:
-        raise FpjaxInputError(f"{key} needs a constant model delay: set {key}=0 (or auto) "
-                              "with an estimator")
-    if hs and block > 1:  # name the shortest delay, whose block the message suggests
-        k = min(hs, key=lambda k: float(np.min(hs[k])))
-        check_block(block, hs[k], dt=dt, key=k)
-    return block if block > 1 else 0
-
-
 # ------------------------------------------------------------------------------------------
 # Plan: everything a sweep needs, validated on concrete values before anything compiles
 # ------------------------------------------------------------------------------------------
@@ -355,7 +332,11 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
     # the whole batch built eagerly (no compile of the loop) and checked like one scenario
     params = jax.vmap(lambda c: fam.make_params(c, dtype))(cols)
     blocks = fam.block_lines
-    block = _resolve_block(st["block"], structure, cols, dt, n["block"]) if blocks else 0
+    block = resolve_block(
+        st["block"], {k: cols[k] for k in ("plant.h", "controller.h") if k in cols}, dt=dt,
+        varying=bool(structure.get("plant.delay.varying", False)),
+        estimator=str(structure.get("estimator.name", "none")) != "none",
+        key=n["block"]) if blocks else 0
     fam.check_params(params, structure, scheme, batched=True)
     rep = st["report"]
     outs = tuple(fam.output_names)
