@@ -13,6 +13,7 @@ import sys
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from fpjax.observer import DISTURBANCE_METHODS, GAIN_RULES
@@ -399,6 +400,16 @@ def plant_kind(cfg_or_name) -> ConfigKind:
     if fam not in _KINDS:
         _KINDS[fam] = ConfigKind(fam)
     return _KINDS[fam]
+
+
+def json_num(v):
+    """A metric as metrics.json holds it: a number (None where not finite) for one value, a
+    list for several; flags as booleans."""
+    v = np.asarray(v)
+    if v.dtype == bool:
+        return bool(v) if v.ndim == 0 else v.tolist()
+    out = [None if not math.isfinite(float(x)) else float(x) for x in v.ravel()]
+    return out[0] if len(out) == 1 else out
 
 
 def fmt(v):

@@ -25,8 +25,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from fpjax import schemes as scheme_registry
 from fpjax.cli.cache import use_cache_setting
-from fpjax.cli.common import (disturbance_of, fail, fmt, plant_kind, quiet_logs, scheme_of,
-                              to_plain)
+from fpjax.cli.common import (disturbance_of, fail, fmt, json_num, plant_kind, quiet_logs,
+                              scheme_of, to_plain)
 from fpjax.cli.uav import run_uav_experiment
 from fpjax.cli.paths import config_dir
 from fpjax.stability import note_names, verdict_names
@@ -140,14 +140,6 @@ def _stability(cfg):
     return st
 
 
-def _json_num(v):
-    v = np.asarray(v)
-    if v.dtype == bool:
-        return bool(v) if v.ndim == 0 else v.tolist()
-    out = [None if not math.isfinite(float(x)) else float(x) for x in v.ravel()]
-    return out[0] if len(out) == 1 else out
-
-
 def execute(cfg: DictConfig, outdir: Path, log=print) -> list[dict]:
     """Run the planned simulations; write metrics.json, trajectory.npz, figures, summary.md."""
     import jax
@@ -174,12 +166,12 @@ def execute(cfg: DictConfig, outdir: Path, log=print) -> list[dict]:
         t0 = time.perf_counter()
         res = jax.block_until_ready(fn(run["params"]))
         wall = time.perf_counter() - t0
-        met = {name: _json_num(getattr(res.metrics, name)) for name in METRIC_NAMES}
+        met = {name: json_num(getattr(res.metrics, name)) for name in METRIC_NAMES}
         met["verdict"] = str(verdict_names(np.asarray(res.metrics.verdict)))
         met["growth_note"] = str(note_names(np.asarray(res.metrics.growth_note)))
         est = estimator_name(run["cfg"])
         if est != "none":
-            met.update({name: _json_num(getattr(res.metrics, name))
+            met.update({name: json_num(getattr(res.metrics, name))
                         for name in ESTIMATOR_METRIC_NAMES})
         if rec and (est != "none" or varying(run["cfg"])):
             met.update(_delay_metrics(res.trace, run, T))

@@ -17,7 +17,6 @@ reference), plus ``uav_errors.png``.
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -27,7 +26,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from fpjax import uav
-from fpjax.cli.common import disturbance_of, dtype_of, fmt, plant_kind, to_plain
+from fpjax.cli.common import disturbance_of, dtype_of, fmt, json_num, plant_kind, to_plain
 from fpjax.validate import FpjaxInputError
 
 
@@ -70,14 +69,6 @@ def plan_runs(cfg: DictConfig, log=print) -> list[dict]:
             run_cfg = OmegaConf.merge(cfg, over)
             runs.append({"scheme": scheme, "label": f"{scheme} [{v.label}]", "cfg": run_cfg})
     return runs
-
-
-def _json_num(v):
-    v = np.asarray(v)
-    if v.dtype == bool:
-        return bool(v) if v.ndim == 0 else v.tolist()
-    out = [None if not math.isfinite(float(x)) else float(x) for x in v.ravel()]
-    return out[0] if v.ndim == 0 else out
 
 
 def prepare(cfg: DictConfig, log=print) -> list[dict]:
@@ -126,8 +117,8 @@ def run_uav_experiment(cfg: DictConfig, outdir, log=None) -> list[dict]:
         t0 = time.perf_counter()
         res = jax.block_until_ready(fn(run["params"]))
         wall = time.perf_counter() - t0
-        met = {name: _json_num(getattr(res.metrics, name)) for name in METRIC_NAMES}
-        met["effort"] = _json_num(res.acc.effort)
+        met = {name: json_num(getattr(res.metrics, name)) for name in METRIC_NAMES}
+        met["effort"] = json_num(res.acc.effort)
         from fpjax.stability import note_names, verdict_names
 
         met["verdict"] = str(verdict_names(np.asarray(res.metrics.verdict)))
