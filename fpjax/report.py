@@ -776,11 +776,16 @@ def _axes_text(job: Job) -> str:
     return "; ".join(parts) or "none"
 
 
-def build_report(dirs: Sequence[Path], out: Path, *, fmt: str = "md", metric: str | None = None,
-                 overlay: str | None = None, marks=None, title: str | None = None) -> Path:
+def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
+                 metric: str | None = None, overlay: str | None = None, marks=None,
+                 title: str | None = None) -> Path:
     """Write ``report.md`` (or ``report.html``) and figures into ``out`` for the sweep
     directories ``dirs`` (several: side by side). Report options default to the first job's
-    ``report`` config section."""
+    ``report`` config section, then to :data:`fpjax.studies.sweep.plan.REPORT_DEFAULTS`
+    (``fmt`` None: that default's format, md)."""
+    from fpjax.studies.sweep.plan import REPORT_DEFAULTS
+    from fpjax.studies.sweep.tables import resolve_metric
+
     jobs = [Job(d) for d in dirs]
     if not jobs:
         raise FileNotFoundError("no finished sweep (manifest.json + results.npz) found")
@@ -793,17 +798,16 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str = "md", metric: st
         _LABELS.update({k: v for k, v in j.labels.items() if k not in _DERIVED_LABELS})
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    rep = jobs[0].cfg.get("report", {}) or {}
-    from fpjax.studies.sweep.tables import resolve_metric
-
-    asked = metric or str(rep.get("metric", "rms_e_tail"))
+    rep = {**REPORT_DEFAULTS, **(jobs[0].cfg.get("report", {}) or {})}
+    fmt = REPORT_DEFAULTS["format"] if fmt is None else fmt
+    asked = metric or str(rep["metric"])
     metric = resolve_metric(asked, list(jobs[0].table))
     if metric is None:
         raise KeyError(f"metric {asked!r} not in the results; available: "
                        f"{[k for k in jobs[0].table if k not in ('scenario', 'grid', 'draw')]}")
     overlay = overlay if overlay is not None else rep.get("overlay")
     marks = marks if marks is not None else (rep.get("marks") or [])
-    k_worst = int(rep.get("worst", 6))
+    k_worst = int(rep["worst"])
     j0 = jobs[0]
     name = title or str(_get(j0.cfg, "sweep.name", "sweep"))
     md = [f"# fpjax sweep report: {name}", ""]
@@ -825,7 +829,7 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str = "md", metric: st
     if n_grid == 2:
         p = out / "heatmap.png"
         notes = heatmaps(jobs, metric, p, overlay=overlay, marks=marks,
-                         log_color=bool(rep.get("log_color", True)))
+                         log_color=bool(rep["log_color"]))
         figs.append(("Heat-map", p, f"`{metric}` per cell (grey with red × : diverged)"))
         md += ["## Heat-map", "", f"![heat-map]({p.name})", ""]
         md += [f"`{metric}` per grid cell; grey cells with a red × diverged (any draw). "

@@ -138,3 +138,15 @@ def test_monte_carlo_report_with_time_varying_delay(tmp_path):
     summ = report.Job(out).summary
     assert 0.0 <= summ["failure_rate"] <= 1.0
     assert summ["metrics"]["rms_e_tail"]["p5"] <= summ["metrics"]["rms_e_tail"]["p95"]
+
+
+def test_report_defaults_are_declared_once():
+    """configs/sweep.yaml's report section spells out REPORT_DEFAULTS (the one declaration the
+    study spec, fpjax-report and the multirun callback fall back to), key for key."""
+    from omegaconf import OmegaConf
+
+    from fpjax.cli.paths import config_dir
+    from fpjax.studies.sweep.plan import REPORT_DEFAULTS
+
+    yaml = OmegaConf.to_container(OmegaConf.load(Path(config_dir()) / "sweep.yaml").report)
+    assert yaml == REPORT_DEFAULTS

@@ -17,7 +17,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="where to write the report (default: dir)")
     ap.add_argument("--metric", default=None, help="heat-map / worst-case metric "
                     "(default: the sweep's report.metric)")
-    ap.add_argument("--format", default="md", choices=("md", "html"))
+    ap.add_argument("--format", default=None, choices=("md", "html"),
+                    help="md or html (default: md, fpjax.studies.sweep.REPORT_DEFAULTS)")
     ap.add_argument("--overlay", default=None, choices=("small_gain", "delay_margin", "none"))
     args = ap.parse_args(argv)
     from fpjax import report

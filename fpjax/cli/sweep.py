@@ -245,8 +245,10 @@ class MultirunReport(Callback):
     multirun's directory (what ``fpjax-report <dir>`` writes)."""
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
-        rep = config.get("report", None) or {}
-        if not rep.get("enabled", True):
+        from fpjax.studies.sweep.plan import REPORT_DEFAULTS
+
+        rep = {**REPORT_DEFAULTS, **(config.get("report", None) or {})}
+        if not rep["enabled"]:
             return
         from fpjax import report
 
@@ -259,7 +261,7 @@ class MultirunReport(Callback):
                              for ov in _job_overrides(list(config.hydra.overrides.task)))
         jobs = [d for d in mine if status(d)[0] == "complete"] or report.find_jobs(root)
         if len(jobs) > 0:
-            path = report.build_report(jobs, root, fmt=str(rep.get("format", "md")))
+            path = report.build_report(jobs, root, fmt=str(rep["format"]))
             _log(f"fpjax-sweep: {len(jobs)} job(s) side by side: {path}")
 
 
