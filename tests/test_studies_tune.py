@@ -232,3 +232,21 @@ def test_library_messages_name_the_spec_fields():
                          r"^params\.controller\.kp: transform log .* init must be > 0")):
         with pytest.raises(FpjaxInputError, match=match):
             st.prepare(_small(**over))
+
+
+def test_family_capabilities_not_names_shape_the_tuning_study():
+    """The tuning study asks the family, never its name: the double-pole rule's rate is the
+    scalar family's ``rule_knobs`` and the plant a tuned config pins its ``plant_config``
+    (both kept by the family with a scheme's own knobs)."""
+    scalar, uav = families.get("scalar"), families.get("uav")
+    assert st._rule_inert(uav, "controller.lam", {}, []) is None
+    assert st._rule_inert(scalar, "controller.lam", {"controller.kp": 1.0}, []) is None
+    assert "double-pole rule" in st._rule_inert(scalar, "controller.lam", {"controller.kp": 1.0},
+                                                ["controller.ki"])
+    for fam, scheme, pinned in ((scalar, "filtered_smith", None), (uav, "proposed", "uav")):
+        assert fam.for_scheme(scheme).plant_config == pinned
+        P = {"family": fam.for_scheme(scheme), "scheme": scheme,
+             "structure": {"controller.r": 2, "controller.gain_rule": "binomial",
+                           "controller.disturbance": "sanz"}}
+        text = st.tuned_yaml(P, {"controller.p0": 3.0}, "test")
+        assert ("override /plant: uav" in text) == (pinned == "uav"), text

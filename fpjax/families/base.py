@@ -89,6 +89,13 @@ class Family:
     varying_delay: bool = False   # time-varying true delay available
     block_lines: bool = False     # its loops run delay lines in block mode (fpjax.delay)
     shape_keys: tuple = ()        # config keys whose shapes bind the table (specialise)
+    # knobs that set others by a rule where those are absent: rate knob -> (the knobs it sets,
+    # what it sets, in words); with all of them given, tuning the rate changes nothing
+    rule_knobs: Mapping = {}
+    # the plant config (configs/plant/<name>.yaml) that selects this family whatever the
+    # user's plant group, for configs written for it (a tuned config); None: the family has
+    # several plant configs (or is the default one), the user's choice stays
+    plant_config: str | None = None
 
     @property
     def schemes(self) -> tuple:
@@ -259,7 +266,7 @@ class WithSchemeKnobs(Family):
     def __init__(self, base: Family, scheme):
         self.base, self.scheme_obj = base, scheme
         for attr in ("name", "output_names", "config_groups", "estimators", "varying_delay",
-                     "block_lines", "shape_keys"):
+                     "block_lines", "shape_keys", "rule_knobs", "plant_config"):
             setattr(self, attr, getattr(base, attr))
         self.own = KnobTable(family=f"{base.name}+{scheme.name}", knobs=tuple(scheme.knobs))
         clash = [k.name for k in scheme.knobs if k.name in base.table]

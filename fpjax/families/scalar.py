@@ -186,6 +186,8 @@ class ScalarFamily(Family):
     estimators = True
     varying_delay = True
     block_lines = True
+    rule_knobs = {"controller.lam": (("controller.kp", "controller.ki"),
+                                     "the PI gains by the double-pole rule")}
 
     def groups(self, structure: Mapping) -> tuple:
         return groups(bool(structure.get("plant.delay.varying", False)),

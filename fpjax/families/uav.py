@@ -86,6 +86,7 @@ class UAVFamily(Family):
     table = TABLE
     output_names = uav.OUTPUT_NAMES
     config_groups = ("plant", "sim")
+    plant_config = "uav"
     # its loops take block-mode delay lines (system(..., block=D)), equal to the per-step lines
     # to round-off but not bit for bit (the window sums restart instead of re-syncing), so the
     # studies keep per-step lines for the UAV and reproduce the same rows as ever

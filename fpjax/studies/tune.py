@@ -381,13 +381,17 @@ def inert_reason(family, scheme: str, structure: Mapping, knob: str) -> str | No
     return None
 
 
-def _lam_inert(family, base: Mapping, tuned) -> str | None:
-    """The double-pole rate λ sets kp and ki only where they are not given (scalar family)."""
-    given = [k for k in ("controller.kp", "controller.ki") if k in base or k in tuned]
-    if family.name == "scalar" and len(given) == 2:
-        return ("controller.lam only sets the PI gains by the double-pole rule, and both "
-                "controller.kp and controller.ki are given or tuned: tune those, or leave them "
-                "unset (null) to tune the rule's rate")
+def _rule_inert(family, knob: str, base: Mapping, tuned) -> str | None:
+    """A rate knob sets others by a rule only where they are not given (the family's
+    ``rule_knobs``: the scalar family's controller.lam sets kp and ki)."""
+    rule = dict(family.rule_knobs).get(knob)
+    if rule is None:
+        return None
+    sets, what = rule
+    if all(k in base or k in tuned for k in sets):
+        return (f"{knob} only sets {what}, and {'both' if len(sets) == 2 else 'all of'} "
+                f"{' and '.join(sets)} are given or tuned: tune those, or leave them unset "
+                "(null) to tune the rule's rate")
     return None
 
 
@@ -429,8 +433,8 @@ def _param_specs(spec, family, structure, base, scheme, n) -> tuple:
         where = f"{n['params']}.{knob}"
         if knob not in known:
             raise FpjaxInputError(f"{where}: {_not_here(family, knob)}; choose from {known}")
-        why = inert_reason(family, scheme, structure, knob) or (
-            _lam_inert(family, base, [k for k, _ in items]) if knob == "controller.lam" else None)
+        why = (inert_reason(family, scheme, structure, knob)
+               or _rule_inert(family, knob, base, [k for k, _ in items]))
         if why:
             raise FpjaxInputError(f"{where}: {why}")
         init = v.get("init")
@@ -707,8 +711,9 @@ def evaluate(spec: TuneSpec, values: Mapping | None = None, *, names: Mapping | 
 # The tuning run
 # ------------------------------------------------------------------------------------------
 def tuned_yaml(P, values: Mapping, note: str) -> str:
-    """A ``# @package _global_`` config that pins the controller (and, for another family than
-    the scalar one, the plant) and the tuned values, with the structure they were tuned for."""
+    """A ``# @package _global_`` config that pins the controller (and, for a family with one
+    plant config, ``Family.plant_config``, the plant) and the tuned values, with the structure
+    they were tuned for."""
     import yaml
 
     nested: dict = {}
@@ -728,8 +733,8 @@ def tuned_yaml(P, values: Mapping, note: str) -> str:
     body = yaml.dump(nested, default_flow_style=False, allow_unicode=True, sort_keys=False)
     est = str(s.get("estimator.name", "none"))  # an estimator travels with its tuned gains
     extra = f"\n  - override /estimator: {est}" if est != "none" else ""
-    if P["family"].name != "scalar":
-        extra = f"\n  - override /plant: {P['family'].name}" + extra
+    if P["family"].plant_config:
+        extra = f"\n  - override /plant: {P['family'].plant_config}" + extra
     return (f"# @package _global_\n# {note}\n# use: fpjax-sim --config-dir <this run dir> "
             f"+tuned=<name>   (also fpjax-sweep)\ndefaults:\n  - override /controller: "
             f"{P['scheme']}{extra}\n\n{body}")
