@@ -168,7 +168,14 @@ def simulator(system, T: float, *, record_every: int = 0, checkpoint_every: int 
     """``jit(vmap(simulate))`` over stacked params, returning ``(metrics, acc, trace)`` with the
     batch leading; with ``devices`` (an int, a device list or a Mesh) split over them (any batch
     size: padded to a multiple of the device count, cut back after). Compiles once per batch
-    shape; numeric values (delays, gains, references, ...) never recompile."""
+    shape; numeric values (delays, gains, references, ...) never recompile. A ``record_every``
+    that records nothing (more than the run's steps) or does not fit the loop's delay block is
+    refused here (:func:`fpjax.validate.check_record_every`)."""
+    from fpjax.validate import check_record_every
+
+    record_every = check_record_every(record_every, T, system.dt,
+                                      block=getattr(system, "block", 0))
+
     def many(P):
         res = simulate_batch(system, P, T, record_every=record_every,
                              checkpoint_every=checkpoint_every, stability=stability)

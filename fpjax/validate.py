@@ -101,6 +101,35 @@ def resolve_block(block, delays, *, dt: float, varying: bool = False, estimator:
     return b if b > 1 else 0
 
 
+def check_record_every(record_every, T, dt: float, *, block: int = 0,
+                       key: str = "record_every", T_key: str = "T", dt_key: str = "dt") -> int:
+    """``record_every`` (keep every n-th step of the trajectory; 0: none) as a whole number:
+    at most the run's ``round(T / dt)`` steps (a longer one would record no sample at all) and,
+    with delay lines in blocks of ``block`` steps, a multiple of it. ``key`` / ``T_key`` /
+    ``dt_key`` name the settings in messages."""
+    rec = whole_number(record_every)
+    if rec is None or rec < 0:
+        raise FpjaxInputError(f"{key}={record_every!r} must be a whole number >= 0 (0 records "
+                              "nothing, n keeps every n-th step)")
+    if not rec:
+        return 0
+    steps = int(round(float(T) / float(dt)))
+    if rec > steps:
+        eg = max(1, steps // 100)
+        raise FpjaxInputError(
+            f"{key}={rec} is more than the run's {steps} step(s) ({T_key}={float(T):g} at "
+            f"{dt_key}={float(dt):g}), so not one sample would be recorded: set {key} <= "
+            f"{steps} (e.g. {key}={eg}), {key}=0 to record nothing, or raise {T_key}")
+    block = int(block or 0)
+    if block > 1 and rec % block:
+        fit = max(block, rec // block * block)
+        raise FpjaxInputError(
+            f"{key}={rec} must be a multiple of the loop's delay block ({block} steps: its delay "
+            f"lines advance a block at a time): set {key}={fit}, or build the loop with "
+            "per-step delay lines (block=0)")
+    return rec
+
+
 def check_delay(key: str, h, *, dt: float, capacity: int, h_max_key: str = "h_max",
                 where: str = "") -> None:
     """A delay (or an array of them) must lie in ``[0, (capacity - 2) dt]``, what the ring

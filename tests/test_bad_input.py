@@ -32,6 +32,9 @@ SIM = [
     (['record_every=-1'], 'record_every'),
     (['record_every=2.5'], 'record_every'),
     (['record_every=abc'], 'record_every'),
+    (['T=0.05', 'record_every=100'], 'record_every=100 is more than the run\'s 50 step(s)'),
+    (['plant=uav', 'controller=proposed', 'T=0.05', 'record_every=100'],
+     'record_every=100 is more than the run\'s'),
     (['dtype=float16'], 'dtype'),
     (['plots=maybe'], 'plots'),
     (['compare=[lechappe,foo]'], "unknown controller 'foo'"),
@@ -163,3 +166,34 @@ def test_the_cli_prints_the_message_without_a_traceback(tmp_path):
     assert out.returncode == 2
     assert "fpjax: error: controller.r must be a whole number, got '1.5'" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def _scalar_loop(block=0):
+    from fpjax import families
+
+    return families.get("scalar").make(
+        "pi", {"plant.a": -0.9, "plant.b": 812.7, "plant.h": 0.5, "reference.levels": [700.0]},
+        block=block, dt=0.01, h_max=1.0)
+
+
+@pytest.mark.parametrize("T, record_every, block, words", [
+    (0.2, 30, 0, "record_every=30 is more than the run's 20 step(s) (T=0.2 at dt=0.01)"),
+    (0.2, -1, 0, "record_every=-1 must be a whole number >= 0"),
+    (0.2, 6, 4, "record_every=6 must be a multiple of the loop's delay block (4 steps"),
+])
+def test_library_refuses_a_record_every_that_records_nothing(T, record_every, block, words):
+    """Family.simulate / simulate_batch and fpjax.batch.simulator refuse, before tracing, a
+    record_every longer than the run (it used to end in a traceback from the CLI's writer)
+    or off the loop's delay block."""
+    from fpjax import families
+    from fpjax.batch import simulator
+
+    loop, params = _scalar_loop(block)
+    fam = families.get("scalar")
+    for run in (lambda: fam.simulate(loop, params, T, record_every=record_every),
+                lambda: fam.simulate_batch(loop, params, T, record_every=record_every),
+                lambda: simulator(loop, T, record_every=record_every)):
+        with pytest.raises(FpjaxInputError) as err:
+            run()
+        assert words in str(err.value), str(err.value)
+        assert FIX.search(str(err.value))

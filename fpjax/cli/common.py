@@ -18,7 +18,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from fpjax.observer import DISTURBANCE_METHODS, GAIN_RULES
 from fpjax.knobs import RULE
-from fpjax.validate import FpjaxInputError
+from fpjax.validate import FpjaxInputError, check_record_every
 
 DTYPES = {"float64": jnp.float64, "float32": jnp.float32}
 
@@ -211,14 +211,10 @@ def check_flag(cfg, key: str, default: bool = True) -> bool:
 
 def check_run(cfg: DictConfig) -> None:
     """The settings of one fpjax-sim invocation that are not a family's knobs: ``plots``,
-    ``dtype``, ``record_every``, ``compare``, ``variants`` (each refused with the fix, never
-    coerced)."""
+    ``dtype``, ``compare``, ``variants`` (each refused with the fix, never coerced;
+    ``record_every`` is :func:`check_cfg`'s, against the run's steps)."""
     check_flag(cfg, "plots")
     dtype_of(cfg)
-    rec = cfg.get("record_every", 0)
-    if rec is not None and (isinstance(rec, bool) or not isinstance(rec, int) or rec < 0):
-        raise FpjaxInputError(f"record_every={rec} must be a whole number >= 0 (0 records "
-                              "nothing, n keeps every n-th step)")
     comp = cfg.get("compare", None)
     if comp is not None and (not isinstance(comp, ListConfig) or not len(comp)
                              or not all(isinstance(c, str) for c in comp)):
@@ -290,6 +286,8 @@ def check_cfg(cfg: DictConfig, schemes: list[str], kind: "ConfigKind | None" = N
     if rec is not None and (isinstance(rec, bool) or not isinstance(rec, int) or rec < 0):
         raise FpjaxInputError(f"record_every={rec} must be a whole number >= 0 (0 records "
                               "nothing, n keeps every n-th step)")
+    if rec:  # the CLIs run per-step delay lines: no block to fit
+        check_record_every(rec, T, dt)
     check_unknown(kind, cfg)
     structure = kind.structure(cfg)  # types and ranges of the structural settings
     kind.family.check_structure(structure, [s for s in schemes if s in kind.schemes])

@@ -231,15 +231,20 @@ class Family:
     def simulate(self, system, params, T, record_every=0, checkpoint_every=0,
                  stability="auto"):
         from fpjax.simulate import simulate
+        from fpjax.validate import check_record_every
 
-        return simulate(system, params, T, record_every=record_every,
+        rec = check_record_every(record_every, T, system.dt,
+                                 block=getattr(system, "block", 0))
+        return simulate(system, params, T, record_every=rec,
                         checkpoint_every=checkpoint_every, stability=stability)
 
     def simulate_batch(self, system, params, T, record_every=0, stability="auto"):
         from fpjax.simulate import simulate_batch
+        from fpjax.validate import check_record_every
 
-        return simulate_batch(system, params, T, record_every=record_every,
-                              stability=stability)
+        rec = check_record_every(record_every, T, system.dt,
+                                 block=getattr(system, "block", 0))
+        return simulate_batch(system, params, T, record_every=rec, stability=stability)
 
     def make(self, scheme: str, values: Mapping | None = None, dtype=jnp.float64,
              block: int = 0, **structure):

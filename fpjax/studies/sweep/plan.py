@@ -44,7 +44,7 @@ from fpjax import families
 from fpjax.knobs import whole_number as _whole
 from fpjax.studies.sweep import axes as sw
 from fpjax.studies.sweep.tables import resolve_metric
-from fpjax.validate import FpjaxInputError, check_horizon, resolve_block
+from fpjax.validate import FpjaxInputError, check_horizon, check_record_every, resolve_block
 
 # A study larger than this is refused before its columns are built (10^8 float64 rows of one
 # knob already take 800 MB, and every part of a split study builds all of them): use fewer
@@ -348,6 +348,8 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
         raise FpjaxInputError(f"{n['report.metric']}={metric} is not a metric; choose one of "
                               f"{list(dict.fromkeys(METRICS + tuple(metric_cols)))}")
     T = st["T"]
+    if rep["record_every"]:  # the recorded trajectories (per-step delay lines)
+        check_record_every(rep["record_every"], T, dt, key=n["report.record_every"], T_key=n["T"])
     stability = st["stability"]
     if stability and stability != "spectrum":  # (the spectrum needs no horizon)
         hs = [np.asarray(cols[k], float) for k in ("plant.h", "controller.h") if k in cols]
