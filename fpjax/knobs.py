@@ -63,6 +63,9 @@ class Knob:
     fix: str = ""
     example: Any = None
     zero_scalar: bool = False  # vectors of fixed length: a bare 0 means all zeros
+    # a knob of a ``group`` whose value other than its default asks for the group's effect
+    # (a delay amplitude, a jitter): set while the group is off, it is refused, not ignored
+    activates: bool = False
 
 
     def __post_init__(self):
@@ -194,6 +197,23 @@ def _show(value) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
+# what switches a knob group on (the knobs of a group exist only with it): in words, and the
+# setting that does it
+GROUP_NEEDS = {"delay": ("a time-varying true delay", "plant.delay.varying=true"),
+               "estimator": ("an online delay estimator", "estimator=<kind>")}
+
+
+def is_default(k: Knob, value) -> bool:
+    """Whether ``value`` (a value or a column of them) is the knob's default everywhere."""
+    try:
+        a, d = np.asarray(value, float), np.asarray(k.default, float)
+        if a.size == 0 or d.size == 0:
+            return a.size == d.size
+        return bool(np.all(a == d))
+    except (TypeError, ValueError):  # another shape than the default's: not the default
+        return False
+
+
 @dataclass(frozen=True)
 class KnobTable:
     """The knobs of one family, in declaration order."""
@@ -259,6 +279,7 @@ class KnobTable:
         if unknown:
             raise KeyError(f"unknown {what} setting(s) {unknown}; known settings: "
                            f"{list(self.numeric)}")
+        self.check_groups(values, groups)
         out = self.defaults(groups)
         out.update(values)
         for k in self.knobs:
@@ -267,6 +288,21 @@ class KnobTable:
             if k.group and k.group not in groups:
                 out.pop(k.name, None)
         return out
+
+    def check_groups(self, values: Mapping, groups: Iterable[str], where: str = "") -> None:
+        """A knob that ``activates`` its group, set to another value than its default while the
+        group is off, is refused naming the setting that switches the group on (it would be
+        dropped: the loop built without the group never reads it)."""
+        groups = set(groups)
+        for name, v in values.items():
+            k = self._by_name.get(name)
+            if k is None or not k.activates or not k.group or k.group in groups:
+                continue
+            if not is_default(k, v):
+                need, switch = GROUP_NEEDS.get(k.group, (f"the {k.group} group", k.group))
+                raise FpjaxInputError(
+                    f"{name}={_show(v)}{where} has no effect without {need}: set {switch}, or "
+                    f"leave {name} at {_show(k.default)}")
 
     def check(self, values: Mapping, where: str = "") -> None:
         """Types, finiteness and ranges of known knobs in ``values`` (scalars or columns)."""
@@ -315,3 +351,8 @@ class KnobTable:
             rows.append(f"| `{k.name}` | {d} | {kind} | {rng} | {k.unit} | {k.label} | "
                         f"{k.place} |")
         return "\n".join(rows)
+
+
+def show(value) -> str:
+    """A value as messages show it (``[1,2]`` for a list)."""
+    return _show(value)

@@ -223,6 +223,32 @@ def _check_profile_range(lo, hi, h_cap, h_max_key, where=""):
             "must stay >= 0; raise plant.h or the levels, or shrink the variation.")
 
 
+def check_profile_settings(ramp_start=0.0, ramp_end=0.0, walk=0.0, walk_bound=0.0,
+                           where: str = "") -> None:
+    """The delay profile's settings that would otherwise be ignored without a word (values or
+    batch columns): a ramp that ends before it starts (no ramp at all), a random walk held at
+    0 by a zero bound."""
+    rs, re_ = np.asarray(ramp_start, float), np.asarray(ramp_end, float)
+    bad = re_ < rs
+    if np.any(bad):
+        i = np.flatnonzero(np.broadcast_to(bad, np.broadcast(rs, re_).shape).ravel())[0]
+        a = float(np.broadcast_to(rs, bad.shape).ravel()[i])
+        b = float(np.broadcast_to(re_, bad.shape).ravel()[i])
+        raise FpjaxInputError(
+            f"plant.delay.ramp_end={b:g} is before plant.delay.ramp_start={a:g}{where}, so the "
+            "ramp would never run: set plant.delay.ramp_end > plant.delay.ramp_start (the ramp "
+            "rises at plant.delay.rate between them)")
+    w, wb = np.asarray(walk, float), np.asarray(walk_bound, float)
+    held = (w > 0) & (wb == 0)
+    if np.any(held):
+        i = np.flatnonzero(np.broadcast_to(held, np.broadcast(w, wb).shape).ravel())[0]
+        raise FpjaxInputError(
+            f"plant.delay.walk={float(np.broadcast_to(w, held.shape).ravel()[i]):g} with "
+            f"plant.delay.walk_bound=0{where} holds the random walk at 0: set "
+            "plant.delay.walk_bound > 0 (the walk's bound in s, e.g. plant.delay.walk_bound=0.2) "
+            "or plant.delay.walk=0")
+
+
 EST_RULES = (
     ("gamma", lambda v, dt: v >= 0, "must be >= 0 (adaptation rate, 1/s)"),
     ("eps", lambda v, dt: v > 0, "must be > 0 (normalisation floor)"),
@@ -330,6 +356,8 @@ def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
         lo, hi = profile_bounds(pp.h, dp.amp, dp.jitter, opt(dp.levels, ()), opt(dp.rate),
                                 opt(dp.ramp_start), opt(dp.ramp_end), opt(dp.walk_bound))
         _check_profile_range(lo, hi, h_cap, names["h_max"])
+        check_profile_settings(opt(dp.ramp_start), opt(dp.ramp_end), opt(dp.walk),
+                               opt(dp.walk_bound))
         if np.any(np.asarray(dp.period) <= 0):
             raise FpjaxInputError("delay profile period must be > 0")
         At = np.asarray(pp.A) + np.asarray(pp.dA)
@@ -389,6 +417,7 @@ def check_scalar_values(values: dict, *, dt: float, capacity: int, where: str = 
                 np.asarray(g("walk_bound"), float) < 0):
             raise FpjaxInputError(f"plant.delay.walk and plant.delay.walk_bound must be >= 0"
                                   f"{where}")
+        check_profile_settings(g("ramp_start"), g("ramp_end"), g("walk"), g("walk_bound"), where)
         if np.any(np.asarray(values["plant.delay.period"], float) <= 0):
             raise FpjaxInputError("plant.delay.period must be > 0 (seconds)")
     if "estimator.gamma" in values:

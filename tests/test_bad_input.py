@@ -96,6 +96,16 @@ SIM = [
     (['plant.delay.varying=true', 'plant.delay.walk=-1'], 'plant.delay.walk and plant.delay.walk_bound must be >= 0'),
     (['plant.delay.varying=true', 'plant.delay.amp=5'], 'the time-varying delay can reach 6 s'),
     (['plant.delay.varying=true', 'plant.delay.jitter=-0.1'], 'plant.delay.jitter'),
+    # settings that were ignored without a word
+    (['plant.delay.amp=0.1'], 'plant.delay.amp=0.1 has no effect without a time-varying true delay: set plant.delay.varying=true'),
+    (['plant.delay.levels=[1.5]', 'plant.delay.times=[5]'], 'plant.delay.levels=[1.5] has no effect without a time-varying'),
+    (['plant.delay.walk=0.1', 'plant.delay.walk_bound=0.2'], 'plant.delay.walk=0.1 has no effect without'),
+    (['plant.delay.varying=true', 'plant.delay.rate=0.01', 'plant.delay.ramp_start=5', 'plant.delay.ramp_end=2'], 'plant.delay.ramp_end=2 is before plant.delay.ramp_start=5'),
+    (['plant.delay.varying=true', 'plant.delay.walk=0.1'], 'plant.delay.walk=0.1 with plant.delay.walk_bound=0 holds the random walk at 0'),
+    (['controller=pi', 'controller.ft.L=5'], 'controller.ft.L=5 has no effect: controller pi has no disturbance predictor'),
+    (['controller=proposed', 'controller.ft.L=5'], 'controller.ft.L=5 has no effect: it is a gain of the finite-time disturbance predictor, unused with controller.disturbance=sanz'),
+    (['compare=[pi,lechappe]', 'controller.disturbance=finite_time', 'controller.ft.eps=0.01'], 'controller.ft.eps=0.01 has no effect: controller pi has no disturbance predictor'),
+    (['plant=uav', 'controller=proposed', 'controller.ft.L=5'], 'unused with controller.disturbance=sanz'),
     (['controller=proposed', 'controller.disturbance=finite_time', 'controller.ft.L=0'], 'controller.ft.L'),
     (['controller=proposed', 'controller.disturbance=finite_time', 'controller.ft.eps=-1'], 'controller.ft.eps'),
     (['controller=proposed', 'controller.disturbance=finite_time', 'controller.ft.lam=[0.9,1.5,2,3,5,8]'], 'controller.ft.lam'),
@@ -197,3 +207,53 @@ def test_library_refuses_a_record_every_that_records_nothing(T, record_every, bl
             run()
         assert words in str(err.value), str(err.value)
         assert FIX.search(str(err.value))
+
+
+@pytest.mark.parametrize("overrides", [
+    ['compare=[pi,proposed]', 'controller.disturbance=finite_time', 'controller.ft.L=5'],
+    ['controller=proposed', 'controller.disturbance=finite_time', 'controller.ft.L=5'],
+    ['plant.delay.period=3', 'plant.delay.seed=4'],  # inert without their amplitude / jitter
+], ids=["compare: one run reads it", "the predictor reads it", "profile shape only"])
+def test_settings_some_run_reads_are_not_refused(overrides, no_compiles):
+    _validate_sim(_compose("sim", ["T=20", *overrides]))
+
+
+SWEEP_VALUES = {"plant.a": -0.9, "plant.b": 812.7, "plant.h": 1.0, "reference.levels": [700.0]}
+
+
+@pytest.mark.parametrize("scheme, values, axes, words", [
+    ("pi", {}, {"controller.ft.L": ["values", 5.0, 20.0]},
+     "controller.ft.L=[ 5. 20.] (in axes or the base values) has no effect: controller pi has "
+     "no disturbance predictor"),
+    ("lechappe", {"plant.delay.walk": 0.1}, {"plant.delay.walk_bound": ["values", 0.0, 0.1]},
+     "plant.delay.walk=0.1 with plant.delay.walk_bound=0 holds the random walk at 0"),
+    ("lechappe", {"plant.delay.rate": 0.01, "plant.delay.ramp_start": 2.0,
+                  "plant.delay.ramp_end": 4.0},
+     {"plant.delay.ramp_end": ["values", 1.0, 3.0]},
+     "plant.delay.ramp_end=1 is before plant.delay.ramp_start=2"),
+], ids=["ft.L axis on pi", "walk bound axis through 0", "ramp end axis before start"])
+def test_swept_values_get_the_new_checks(scheme, values, axes, words, no_compiles):
+    """A swept value goes through the checks a set value gets (a delay axis switches the
+    time-varying delay on: the profile's own settings are then read)."""
+    from fpjax.studies import SweepSpec, plan_sweep
+
+    spec = SweepSpec(family="scalar", scheme=scheme, T=2.0, values={**SWEEP_VALUES, **values},
+                     structure={"dt": 0.01, "h_max": 1.5}, axes=axes, stability=False)
+    with pytest.raises(FpjaxInputError) as err:
+        plan_sweep(spec, log=None)
+    assert words in str(err.value), str(err.value)
+
+
+def test_library_refuses_ignored_settings():
+    """Family.make: a delay-profile setting without the time-varying delay, and the
+    finite-time gains without that predictor, are refused, not dropped."""
+    from fpjax import families
+
+    fam = families.get("scalar")
+    with pytest.raises(FpjaxInputError, match="plant.delay.jitter=0.1 has no effect without a "
+                                              "time-varying true delay"):
+        fam.make("pi", {**SWEEP_VALUES, "plant.delay.jitter": 0.1}, dt=0.01, h_max=1.5)
+    with pytest.raises(FpjaxInputError, match="controller.ft.L=5 has no effect"):
+        fam.make("du", {**SWEEP_VALUES, "controller.ft.L": 5.0}, dt=0.01, h_max=1.5)
+    fam.make("du", {**SWEEP_VALUES, "controller.ft.L": 5.0}, dt=0.01, h_max=1.5,
+             controller__disturbance="finite_time")

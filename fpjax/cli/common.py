@@ -56,9 +56,14 @@ def config_values(family, cfg: DictConfig, controller: DictConfig | None = None,
     so the rule applies per scenario (ĥ follows a swept h), unless ``resolve_followers``."""
     ct = cfg.get("controller", None) if controller is None else controller
     groups = family.groups(config_structure(family, cfg, controller))
-    out = {}
+    out, off = {}, {}
     for k in family.table:
-        if k.structural or (k.group and k.group not in groups):
+        if k.structural:
+            continue
+        if k.group and k.group not in groups:  # read only to refuse what would be ignored
+            val = None if not k.activates else OmegaConf.select(cfg, k.name, default=None)
+            if val is not None:
+                off[k.name] = k.coerce(_plain(val))
             continue
         node, path = _node_path(k.name, cfg, ct)
         if k.default is RULE and not resolve_followers and _follows(node, path):
@@ -66,6 +71,7 @@ def config_values(family, cfg: DictConfig, controller: DictConfig | None = None,
         val = None if node is None else OmegaConf.select(node, path, default=None)
         if val is not None:
             out[k.name] = k.coerce(_plain(val))
+    family.table.check_groups(off, groups)
     return out
 
 
@@ -177,6 +183,19 @@ def _leaves(node, prefix: str):
             yield from _leaves(val, path)
         else:
             yield path
+
+
+def check_used(kind: "ConfigKind", runs: list) -> None:
+    """A setting no run reads (the finite-time predictor's gains where no run uses that
+    predictor: :meth:`fpjax.families.base.Family.unused`) is refused; one that some run of a
+    ``compare`` reads is not."""
+    from fpjax.families.base import unused_message
+
+    found = [kind.family.unused(r["values"], kind.structure(r["cfg"]), r["scheme"])
+             for r in runs]
+    for name, why in (found[0] if found else {}).items():
+        if all(name in f for f in found):
+            raise FpjaxInputError(unused_message(name, runs[0]["values"][name], why))
 
 
 def check_unknown(kind: "ConfigKind", cfg: DictConfig) -> None:

@@ -59,6 +59,9 @@ def controller_structure() -> tuple:
     )
 
 
+# the finite-time disturbance predictor's gains (controller.disturbance=finite_time)
+FINITE_TIME_KNOBS = ("controller.ft.L", "controller.ft.eps", "controller.ft.lam")
+
 # the largest delay buffer (in steps) a loop may be built with: 2^24 float64 entries per
 # buffer row already take 128 MiB per scenario
 MAX_CAPACITY = 1 << 24
@@ -72,6 +75,12 @@ def check_reference_steps(n_levels: int, times, where: str = "") -> None:
                               f"steps reference needs one switching time fewer than levels{where}")
     if np.size(times) and np.any(np.diff(np.asarray(times, float), axis=-1) < 0):
         raise FpjaxInputError(f"reference.times={_list(times)} must be increasing{where}")
+
+
+def unused_message(name: str, value, why: str, where: str = "") -> str:
+    from fpjax.knobs import show
+
+    return f"{name}={show(value)}{where} has no effect: {why}, or leave {name} unset"
 
 
 def _list(v) -> str:
@@ -126,6 +135,49 @@ class Family:
         if fam is None:
             fam = _WITH_SCHEME[key] = WithSchemeKnobs(self, sch)
         return fam
+
+    def disturbance_predictor(self, scheme, structure: Mapping) -> str:
+        """The disturbance predictor the loop of ``scheme`` runs: ``"sanz"`` or
+        ``"finite_time"`` (``controller.disturbance``) where the scheme uses one, ``""`` where it
+        has none."""
+        from fpjax import schemes
+
+        if not schemes.get(scheme).uses_disturbance_predictor:
+            return ""
+        return str(dict(structure or {}).get("controller.disturbance", "sanz"))
+
+    def unused(self, values: Mapping, structure: Mapping, scheme) -> dict:
+        """The knobs of ``values`` set to another value than their default that the loop of
+        ``scheme`` never reads, each with the reason and the fix (the finite-time predictor's
+        gains without that predictor)."""
+        from fpjax import schemes
+        from fpjax.knobs import is_default
+
+        out = {}
+        obs = self.disturbance_predictor(scheme, structure)
+        for name in FINITE_TIME_KNOBS:
+            if (name not in values or name not in self.table or obs == "finite_time"
+                    or is_default(self.table[name], values[name])):
+                continue
+            if not obs:
+                dp = [s for s in self.schemes if schemes.get(s).uses_disturbance_predictor]
+                out[name] = (f"controller {schemes.get(scheme).name} has no disturbance "
+                             f"predictor: choose one of {dp} with "
+                             "controller.disturbance=finite_time")
+            else:
+                out[name] = (f"it is a gain of the finite-time disturbance predictor, unused with "
+                             f"controller.disturbance={obs}: set "
+                             "controller.disturbance=finite_time")
+        return out
+
+    def check_used(self, values: Mapping, structure: Mapping, schemes=(), where: str = ""
+                   ) -> None:
+        """Refuse a knob set (to another value than its default) that none of the loops of
+        ``schemes`` reads (:meth:`unused`): it would be ignored without a word."""
+        found = [self.unused(values, structure, sc) for sc in schemes]
+        for name in (found[0] if found else {}):
+            if all(name in f for f in found):
+                raise self.error(unused_message(name, values[name], found[0][name], where))
 
     # -- errors --------------------------------------------------------------------------
     @staticmethod
@@ -255,6 +307,7 @@ class Family:
         scheme = fam.scheme(scheme).name
         vals = fam.complete(dict(values or {}), s)
         fam.check_values(vals, s)
+        fam.check_used(vals, s, [scheme])
         params = fam.make_params(vals, dtype)
         fam.check_params(params, s, scheme, block=block)
         return fam.system(scheme, s, block=block), params

@@ -48,7 +48,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from fpjax.knobs import whole_number as _whole
+from fpjax.knobs import GROUP_NEEDS, whole_number as _whole
 from fpjax.validate import FpjaxInputError
 
 DTYPES = ("float64", "float32")
@@ -330,8 +330,6 @@ def scalar_knobs(family, structure: Mapping) -> list:
             if not k.structural and k.kind == "float" and (not k.group or k.group in groups)]
 
 
-_GROUP_NEEDS = {"delay": "a time-varying true delay (plant.delay.varying=true)",
-                "estimator": "an online delay estimator (estimator.name other than none)"}
 
 
 def _not_here(family, knob: str) -> str:
@@ -339,18 +337,10 @@ def _not_here(family, knob: str) -> str:
     if k is None:
         return f"{knob} is not a setting of plant family {family.name}"
     if k.group and not k.structural and k.kind == "float":
-        return f"{knob} exists only with {_GROUP_NEEDS.get(k.group, k.group)}"
+        need = GROUP_NEEDS.get(k.group)
+        return f"{knob} exists only with " + (f"{need[0]} ({need[1]})" if need else k.group)
     return (f"{knob} is not a number a tuning run can vary (a {k.kind}"
             + (", structural" if k.structural else "") + " setting)")
-
-
-def _observer_use(family, scheme: str, structure: Mapping) -> str:
-    """``"sanz"`` / ``"finite_time"``: the disturbance predictor the loop runs; ``""``: none."""
-    from fpjax import schemes
-
-    if not schemes.get(scheme).uses_disturbance_predictor:
-        return ""
-    return str(structure.get("controller.disturbance", "sanz"))
 
 
 def inert_reason(family, scheme: str, structure: Mapping, knob: str) -> str | None:
@@ -362,7 +352,7 @@ def inert_reason(family, scheme: str, structure: Mapping, knob: str) -> str | No
     if knob in own and knob not in sch.tunable:
         return (f"scheme {sch.name} does not declare {knob} tunable (its tunable knobs: "
                 f"{list(sch.tunable)})")
-    obs = _observer_use(family, scheme, structure)
+    obs = family.disturbance_predictor(scheme, structure)
     if knob == "controller.p0":
         if not obs:
             return (f"controller {scheme} has no disturbance observer, so controller.p0 (its "
@@ -513,6 +503,7 @@ def prepare(spec: TuneSpec, names: Mapping | None = None) -> dict:
     except KeyError as err:
         raise FpjaxInputError(str(err.args[0]) if err.args else str(err)) from None
     family.check_values(base, structure)
+    family.check_used(base, structure, [scheme])
     ranges = _ranges(spec, family, structure, n)
     specs = _param_specs(spec, family, structure, base, scheme, n)
     knobs = scalar_knobs(family, structure)

@@ -326,6 +326,7 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
             continue
         knob = next((k for k in vec if ax.name.startswith(k + ".")), ax.name)
         fam.table.check({knob: dsg.columns[ax.name]}, where=where)  # the values as drawn
+    fam.check_used(cols, structure, [scheme], where=f" (in {n['axes']} or the base values)")
     cap = fam.capacity(structure)
     sw.check_delays(dsg, cols, dt=dt, capacity=cap)
     dtype = {"float64": jnp.float64, "float32": jnp.float32}[st["dtype"]]
