@@ -50,7 +50,8 @@ delay lines of :mod:`fpjax.delay` (block mode available), the RK4 plant of
 :mod:`fpjax.nonlinear`, the observers of :mod:`fpjax.observer` and the one
 :func:`fpjax.closed_loop.freeze_state`. :func:`fpjax.simulate.simulate` /
 :func:`fpjax.simulate.simulate_batch` run it (metrics on the position, σ from a tangent), and
-:mod:`fpjax.tune` tunes its gains (``make_batch=make_batch``, ``knobs=KNOBS``).
+:mod:`fpjax.tune` tunes its gains (``make_batch=fpjax.families.uav.make_batch``,
+``knobs=KNOBS``).
 """
 from __future__ import annotations
 
@@ -542,13 +543,6 @@ def make_params(values, dtype=jnp.float64) -> UAVParams:
     return UAVParams(plant, hm, grav, gains, obs, ref,
                      g(ct + "rate_ff"), g(ct + "rate_tau"), g("sim.bound"),
                      g("sim.tail_fraction"))
-
-
-def make_batch(columns, dtype=jnp.float64) -> UAVParams:
-    """Batched params from knob columns ((S,) arrays or scalars, broadcast)."""
-    S = max([np.shape(v)[0] for v in columns.values() if np.ndim(v) >= 1] or [1])
-    cols = {k: jnp.broadcast_to(jnp.asarray(v, dtype), (S,)) for k, v in columns.items()}
-    return jax.vmap(lambda c: make_params(c, dtype))(cols)
 
 
 def uav_params(dtype=jnp.float64, **overrides) -> UAVParams:

@@ -20,6 +20,22 @@ class FpjaxInputError(ValueError):
     """Bad input: the message names the setting and the fix."""
 
 
+def whole_number(value):
+    """An integer, or None (``2.5``, ``True``, ``"abc"``, ``nan`` are not)."""
+    if isinstance(value, (bool, np.bool_)):
+        return None
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return int(value) if math.isfinite(value) and float(value).is_integer() else None
+    if isinstance(value, str):
+        try:
+            return int(value.strip())
+        except ValueError:
+            return None
+    return None
+
+
 def check_positive(name: str, value, hint: str = ""):
     v = float(value)
     if not math.isfinite(v) or v <= 0:
@@ -56,6 +72,62 @@ def check_block(block: int, h, *, dt: float, key: str = "plant.h",
             f"{block_key}={block} needs every delay >= (block + 1) dt = {(block + 1) * dt:g} s, "
             f"but {key} = {h_min:g} s: set {block_key}={fit} (or {block_key}=auto, or 0 for "
             "per-step delay lines)")
+
+
+def resolve_block(block, delays, *, dt: float, varying: bool = False, estimator: bool = False,
+                  key: str = "sim.block") -> int:
+    """The delay block of a batch (0: per-step delay lines). ``block="auto"`` picks the longest
+    block the shortest of ``delays`` (setting name -> array of the batch's true or model
+    delays) allows (:func:`block_for`), 0 with a time-varying delay (``varying``), an online
+    delay estimator (``estimator``) or no delays; a whole number ``>= 0`` is checked against
+    them (:func:`check_block`). ``key`` names the setting in messages."""
+    delays = dict(delays or {})
+    if str(block) == "auto":
+        if varying or estimator or not delays:
+            return 0
+        return block_for(min(float(np.min(v)) for v in delays.values()), dt)
+    b = whole_number(block)
+    if b is None or b < 0:
+        raise FpjaxInputError(f"{key}={block!r} must be auto or a whole number >= 0")
+    if b > 1 and varying:
+        raise FpjaxInputError(f"{key} needs a constant delay: set {key}=0 (or auto) with a "
+                              "time-varying delay (plant.delay.varying=true)")
+    if b > 1 and estimator:
+        raise FpjaxInputError(f"{key} needs a constant model delay: set {key}=0 (or auto) "
+                              "with an estimator")
+    if delays and b > 1:  # name the shortest delay, whose block the message suggests
+        k = min(delays, key=lambda k: float(np.min(delays[k])))
+        check_block(b, delays[k], dt=dt, key=k, block_key=key)
+    return b if b > 1 else 0
+
+
+def check_record_every(record_every, T, dt: float, *, block: int = 0,
+                       key: str = "record_every", T_key: str = "T", dt_key: str = "dt") -> int:
+    """``record_every`` (keep every n-th step of the trajectory; 0: none) as a whole number:
+    at most the run's ``round(T / dt)`` steps (a longer one would record no sample at all) and,
+    with delay lines in blocks of ``block`` steps, a multiple of it. ``key`` / ``T_key`` /
+    ``dt_key`` name the settings in messages."""
+    rec = whole_number(record_every)
+    if rec is None or rec < 0:
+        raise FpjaxInputError(f"{key}={record_every!r} must be a whole number >= 0 (0 records "
+                              "nothing, n keeps every n-th step)")
+    if not rec:
+        return 0
+    steps = int(round(float(T) / float(dt)))
+    if rec > steps:
+        eg = max(1, steps // 100)
+        raise FpjaxInputError(
+            f"{key}={rec} is more than the run's {steps} step(s) ({T_key}={float(T):g} at "
+            f"{dt_key}={float(dt):g}), so not one sample would be recorded: set {key} <= "
+            f"{steps} (e.g. {key}={eg}), {key}=0 to record nothing, or raise {T_key}")
+    block = int(block or 0)
+    if block > 1 and rec % block:
+        fit = max(block, rec // block * block)
+        raise FpjaxInputError(
+            f"{key}={rec} must be a multiple of the loop's delay block ({block} steps: its delay "
+            f"lines advance a block at a time): set {key}={fit}, or build the loop with "
+            "per-step delay lines (block=0)")
+    return rec
 
 
 def check_delay(key: str, h, *, dt: float, capacity: int, h_max_key: str = "h_max",
@@ -149,6 +221,32 @@ def _check_profile_range(lo, hi, h_cap, h_max_key, where=""):
         raise FpjaxInputError(
             f"the time-varying delay can fall to {np.min(lo):g} s{where} ({parts}): a delay "
             "must stay >= 0; raise plant.h or the levels, or shrink the variation.")
+
+
+def check_profile_settings(ramp_start=0.0, ramp_end=0.0, walk=0.0, walk_bound=0.0,
+                           where: str = "") -> None:
+    """The delay profile's settings that would otherwise be ignored without a word (values or
+    batch columns): a ramp that ends before it starts (no ramp at all), a random walk held at
+    0 by a zero bound."""
+    rs, re_ = np.asarray(ramp_start, float), np.asarray(ramp_end, float)
+    bad = re_ < rs
+    if np.any(bad):
+        i = np.flatnonzero(np.broadcast_to(bad, np.broadcast(rs, re_).shape).ravel())[0]
+        a = float(np.broadcast_to(rs, bad.shape).ravel()[i])
+        b = float(np.broadcast_to(re_, bad.shape).ravel()[i])
+        raise FpjaxInputError(
+            f"plant.delay.ramp_end={b:g} is before plant.delay.ramp_start={a:g}{where}, so the "
+            "ramp would never run: set plant.delay.ramp_end > plant.delay.ramp_start (the ramp "
+            "rises at plant.delay.rate between them)")
+    w, wb = np.asarray(walk, float), np.asarray(walk_bound, float)
+    held = (w > 0) & (wb == 0)
+    if np.any(held):
+        i = np.flatnonzero(np.broadcast_to(held, np.broadcast(w, wb).shape).ravel())[0]
+        raise FpjaxInputError(
+            f"plant.delay.walk={float(np.broadcast_to(w, held.shape).ravel()[i]):g} with "
+            f"plant.delay.walk_bound=0{where} holds the random walk at 0: set "
+            "plant.delay.walk_bound > 0 (the walk's bound in s, e.g. plant.delay.walk_bound=0.2) "
+            "or plant.delay.walk=0")
 
 
 EST_RULES = (
@@ -258,6 +356,8 @@ def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
         lo, hi = profile_bounds(pp.h, dp.amp, dp.jitter, opt(dp.levels, ()), opt(dp.rate),
                                 opt(dp.ramp_start), opt(dp.ramp_end), opt(dp.walk_bound))
         _check_profile_range(lo, hi, h_cap, names["h_max"])
+        check_profile_settings(opt(dp.ramp_start), opt(dp.ramp_end), opt(dp.walk),
+                               opt(dp.walk_bound))
         if np.any(np.asarray(dp.period) <= 0):
             raise FpjaxInputError("delay profile period must be > 0")
         At = np.asarray(pp.A) + np.asarray(pp.dA)
@@ -317,6 +417,7 @@ def check_scalar_values(values: dict, *, dt: float, capacity: int, where: str = 
                 np.asarray(g("walk_bound"), float) < 0):
             raise FpjaxInputError(f"plant.delay.walk and plant.delay.walk_bound must be >= 0"
                                   f"{where}")
+        check_profile_settings(g("ramp_start"), g("ramp_end"), g("walk"), g("walk_bound"), where)
         if np.any(np.asarray(values["plant.delay.period"], float) <= 0):
             raise FpjaxInputError("plant.delay.period must be > 0 (seconds)")
     if "estimator.gamma" in values:

@@ -18,7 +18,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from fpjax.observer import DISTURBANCE_METHODS, GAIN_RULES
 from fpjax.knobs import RULE
-from fpjax.validate import FpjaxInputError
+from fpjax.validate import FpjaxInputError, check_record_every
 
 DTYPES = {"float64": jnp.float64, "float32": jnp.float32}
 
@@ -56,9 +56,14 @@ def config_values(family, cfg: DictConfig, controller: DictConfig | None = None,
     so the rule applies per scenario (ĥ follows a swept h), unless ``resolve_followers``."""
     ct = cfg.get("controller", None) if controller is None else controller
     groups = family.groups(config_structure(family, cfg, controller))
-    out = {}
+    out, off = {}, {}
     for k in family.table:
-        if k.structural or (k.group and k.group not in groups):
+        if k.structural:
+            continue
+        if k.group and k.group not in groups:  # read only to refuse what would be ignored
+            val = None if not k.activates else OmegaConf.select(cfg, k.name, default=None)
+            if val is not None:
+                off[k.name] = k.coerce(_plain(val))
             continue
         node, path = _node_path(k.name, cfg, ct)
         if k.default is RULE and not resolve_followers and _follows(node, path):
@@ -66,6 +71,7 @@ def config_values(family, cfg: DictConfig, controller: DictConfig | None = None,
         val = None if node is None else OmegaConf.select(node, path, default=None)
         if val is not None:
             out[k.name] = k.coerce(_plain(val))
+    family.table.check_groups(off, groups)
     return out
 
 
@@ -154,34 +160,14 @@ def observer_check_kw(cfg: DictConfig, controller: DictConfig | None = None) -> 
 
 
 def resolve_block(cfg: DictConfig, columns: dict) -> int:
-    """``sim.block`` for a batch: ``auto`` (the default) picks the longest block the batch's
-    shortest true or model delay allows (:func:`fpjax.validate.block_for`), 0 with a
-    time-varying delay; an integer is checked against the delays before compiling."""
-    from fpjax.validate import block_for, check_block
+    """``sim.block`` for a batch (:func:`fpjax.validate.resolve_block` on the config's
+    ``sim.block``, default ``auto``, and the batch's ``plant.h`` / ``controller.h``)."""
+    from fpjax.validate import resolve_block as resolve
 
-    raw = cfg.get("sim", {}).get("block", "auto")
-    dt = float(cfg.dt)
-    hs = {k: columns[k] for k in ("plant.h", "controller.h") if k in columns}
-    if str(raw) == "auto":
-        if varying_delay(cfg) or estimator_name(cfg) != "none" or not hs:
-            return 0
-        return block_for(min(float(np.min(v)) for v in hs.values()), dt)
-    try:
-        block = int(raw)
-    except (TypeError, ValueError):
-        raise FpjaxInputError(f"sim.block={raw!r} must be auto or an integer >= 0") from None
-    if block < 0:
-        raise FpjaxInputError(f"sim.block={block} must be auto or an integer >= 0")
-    if block > 1 and varying_delay(cfg):
-        raise FpjaxInputError("sim.block needs a constant delay: set sim.block=0 (or auto) "
-                              "with plant.delay.varying=true")
-    if block > 1 and estimator_name(cfg) != "none":
-        raise FpjaxInputError("sim.block needs a constant model delay: set sim.block=0 (or "
-                              "auto) with an estimator")
-    if hs and block > 1:  # name the shortest delay, whose block the message suggests
-        key = min(hs, key=lambda k: float(np.min(hs[k])))
-        check_block(block, hs[key], dt=dt, key=key)
-    return block if block > 1 else 0
+    return resolve(cfg.get("sim", {}).get("block", "auto"),
+                   {k: columns[k] for k in ("plant.h", "controller.h") if k in columns},
+                   dt=float(cfg.dt), varying=varying_delay(cfg),
+                   estimator=estimator_name(cfg) != "none", key="sim.block")
 
 
 # config keys that are not knobs but are read by the CLIs
@@ -197,6 +183,19 @@ def _leaves(node, prefix: str):
             yield from _leaves(val, path)
         else:
             yield path
+
+
+def check_used(kind: "ConfigKind", runs: list) -> None:
+    """A setting no run reads (the finite-time predictor's gains where no run uses that
+    predictor: :meth:`fpjax.families.base.Family.unused`) is refused; one that some run of a
+    ``compare`` reads is not."""
+    from fpjax.families.base import unused_message
+
+    found = [kind.family.unused(r["values"], kind.structure(r["cfg"]), r["scheme"])
+             for r in runs]
+    for name, why in (found[0] if found else {}).items():
+        if all(name in f for f in found):
+            raise FpjaxInputError(unused_message(name, runs[0]["values"][name], why))
 
 
 def check_unknown(kind: "ConfigKind", cfg: DictConfig) -> None:
@@ -231,14 +230,10 @@ def check_flag(cfg, key: str, default: bool = True) -> bool:
 
 def check_run(cfg: DictConfig) -> None:
     """The settings of one fpjax-sim invocation that are not a family's knobs: ``plots``,
-    ``dtype``, ``record_every``, ``compare``, ``variants`` (each refused with the fix, never
-    coerced)."""
+    ``dtype``, ``compare``, ``variants`` (each refused with the fix, never coerced;
+    ``record_every`` is :func:`check_cfg`'s, against the run's steps)."""
     check_flag(cfg, "plots")
     dtype_of(cfg)
-    rec = cfg.get("record_every", 0)
-    if rec is not None and (isinstance(rec, bool) or not isinstance(rec, int) or rec < 0):
-        raise FpjaxInputError(f"record_every={rec} must be a whole number >= 0 (0 records "
-                              "nothing, n keeps every n-th step)")
     comp = cfg.get("compare", None)
     if comp is not None and (not isinstance(comp, ListConfig) or not len(comp)
                              or not all(isinstance(c, str) for c in comp)):
@@ -310,6 +305,8 @@ def check_cfg(cfg: DictConfig, schemes: list[str], kind: "ConfigKind | None" = N
     if rec is not None and (isinstance(rec, bool) or not isinstance(rec, int) or rec < 0):
         raise FpjaxInputError(f"record_every={rec} must be a whole number >= 0 (0 records "
                               "nothing, n keeps every n-th step)")
+    if rec:  # the CLIs run per-step delay lines: no block to fit
+        check_record_every(rec, T, dt)
     check_unknown(kind, cfg)
     structure = kind.structure(cfg)  # types and ranges of the structural settings
     kind.family.check_structure(structure, [s for s in schemes if s in kind.schemes])
@@ -420,6 +417,16 @@ def plant_kind(cfg_or_name) -> ConfigKind:
     if fam not in _KINDS:
         _KINDS[fam] = ConfigKind(fam)
     return _KINDS[fam]
+
+
+def json_num(v):
+    """A metric as metrics.json holds it: a number (None where not finite) for one value, a
+    list for several; flags as booleans."""
+    v = np.asarray(v)
+    if v.dtype == bool:
+        return bool(v) if v.ndim == 0 else v.tolist()
+    out = [None if not math.isfinite(float(x)) else float(x) for x in v.ravel()]
+    return out[0] if len(out) == 1 else out
 
 
 def fmt(v):

@@ -59,6 +59,9 @@ def controller_structure() -> tuple:
     )
 
 
+# the finite-time disturbance predictor's gains (controller.disturbance=finite_time)
+FINITE_TIME_KNOBS = ("controller.ft.L", "controller.ft.eps", "controller.ft.lam")
+
 # the largest delay buffer (in steps) a loop may be built with: 2^24 float64 entries per
 # buffer row already take 128 MiB per scenario
 MAX_CAPACITY = 1 << 24
@@ -72,6 +75,12 @@ def check_reference_steps(n_levels: int, times, where: str = "") -> None:
                               f"steps reference needs one switching time fewer than levels{where}")
     if np.size(times) and np.any(np.diff(np.asarray(times, float), axis=-1) < 0):
         raise FpjaxInputError(f"reference.times={_list(times)} must be increasing{where}")
+
+
+def unused_message(name: str, value, why: str, where: str = "") -> str:
+    from fpjax.knobs import show
+
+    return f"{name}={show(value)}{where} has no effect: {why}, or leave {name} unset"
 
 
 def _list(v) -> str:
@@ -89,6 +98,13 @@ class Family:
     varying_delay: bool = False   # time-varying true delay available
     block_lines: bool = False     # its loops run delay lines in block mode (fpjax.delay)
     shape_keys: tuple = ()        # config keys whose shapes bind the table (specialise)
+    # knobs that set others by a rule where those are absent: rate knob -> (the knobs it sets,
+    # what it sets, in words); with all of them given, tuning the rate changes nothing
+    rule_knobs: Mapping = {}
+    # the plant config (configs/plant/<name>.yaml) that selects this family whatever the
+    # user's plant group, for configs written for it (a tuned config); None: the family has
+    # several plant configs (or is the default one), the user's choice stays
+    plant_config: str | None = None
 
     @property
     def schemes(self) -> tuple:
@@ -119,6 +135,49 @@ class Family:
         if fam is None:
             fam = _WITH_SCHEME[key] = WithSchemeKnobs(self, sch)
         return fam
+
+    def disturbance_predictor(self, scheme, structure: Mapping) -> str:
+        """The disturbance predictor the loop of ``scheme`` runs: ``"sanz"`` or
+        ``"finite_time"`` (``controller.disturbance``) where the scheme uses one, ``""`` where it
+        has none."""
+        from fpjax import schemes
+
+        if not schemes.get(scheme).uses_disturbance_predictor:
+            return ""
+        return str(dict(structure or {}).get("controller.disturbance", "sanz"))
+
+    def unused(self, values: Mapping, structure: Mapping, scheme) -> dict:
+        """The knobs of ``values`` set to another value than their default that the loop of
+        ``scheme`` never reads, each with the reason and the fix (the finite-time predictor's
+        gains without that predictor)."""
+        from fpjax import schemes
+        from fpjax.knobs import is_default
+
+        out = {}
+        obs = self.disturbance_predictor(scheme, structure)
+        for name in FINITE_TIME_KNOBS:
+            if (name not in values or name not in self.table or obs == "finite_time"
+                    or is_default(self.table[name], values[name])):
+                continue
+            if not obs:
+                dp = [s for s in self.schemes if schemes.get(s).uses_disturbance_predictor]
+                out[name] = (f"controller {schemes.get(scheme).name} has no disturbance "
+                             f"predictor: choose one of {dp} with "
+                             "controller.disturbance=finite_time")
+            else:
+                out[name] = (f"it is a gain of the finite-time disturbance predictor, unused with "
+                             f"controller.disturbance={obs}: set "
+                             "controller.disturbance=finite_time")
+        return out
+
+    def check_used(self, values: Mapping, structure: Mapping, schemes=(), where: str = ""
+                   ) -> None:
+        """Refuse a knob set (to another value than its default) that none of the loops of
+        ``schemes`` reads (:meth:`unused`): it would be ignored without a word."""
+        found = [self.unused(values, structure, sc) for sc in schemes]
+        for name in (found[0] if found else {}):
+            if all(name in f for f in found):
+                raise self.error(unused_message(name, values[name], found[0][name], where))
 
     # -- errors --------------------------------------------------------------------------
     @staticmethod
@@ -197,12 +256,25 @@ class Family:
         raise NotImplementedError(f"plant family {self.name} defines no make_params")
 
     def make_batch(self, columns: Mapping, dtype=jnp.float64):
+        """Batched params from knob columns, then ``vmap(make_params)``: a scalar knob as an
+        ``(S,)`` array or a scalar (broadcast), a vector knob as ``(S, L)`` or ``(L,)``
+        (broadcast); seeds as ``uint32``, every other column as ``dtype``."""
         import jax
 
-        return jax.vmap(lambda c: self.make_params(c, dtype))(
-            {k: jnp.asarray(v, jnp.uint32 if self.table.get(k) is not None
-                            and self.table[k].kind == "seed" else dtype)
-             for k, v in columns.items()})
+        kinds = {k.name: k.kind for k in self.table}
+        S = 1
+        for k, v in columns.items():
+            shp = np.shape(v)
+            if len(shp) >= (2 if kinds.get(k) == "vector" else 1):
+                S = max(S, shp[0])
+        cols = {}
+        for k, v in columns.items():
+            v = jnp.asarray(v, jnp.uint32 if kinds.get(k) == "seed" else dtype)
+            if kinds.get(k) == "vector":
+                cols[k] = jnp.broadcast_to(v, (S,) + v.shape[-1:]) if v.ndim == 1 else v
+            else:
+                cols[k] = jnp.broadcast_to(v, (S,))
+        return jax.vmap(lambda c: self.make_params(c, dtype))(cols)
 
     def system(self, scheme: str, structure: Mapping, block: int = 0):
         raise NotImplementedError(f"plant family {self.name} defines no system")
@@ -211,15 +283,20 @@ class Family:
     def simulate(self, system, params, T, record_every=0, checkpoint_every=0,
                  stability="auto"):
         from fpjax.simulate import simulate
+        from fpjax.validate import check_record_every
 
-        return simulate(system, params, T, record_every=record_every,
+        rec = check_record_every(record_every, T, system.dt,
+                                 block=getattr(system, "block", 0))
+        return simulate(system, params, T, record_every=rec,
                         checkpoint_every=checkpoint_every, stability=stability)
 
     def simulate_batch(self, system, params, T, record_every=0, stability="auto"):
         from fpjax.simulate import simulate_batch
+        from fpjax.validate import check_record_every
 
-        return simulate_batch(system, params, T, record_every=record_every,
-                              stability=stability)
+        rec = check_record_every(record_every, T, system.dt,
+                                 block=getattr(system, "block", 0))
+        return simulate_batch(system, params, T, record_every=rec, stability=stability)
 
     def make(self, scheme: str, values: Mapping | None = None, dtype=jnp.float64,
              block: int = 0, **structure):
@@ -230,6 +307,7 @@ class Family:
         scheme = fam.scheme(scheme).name
         vals = fam.complete(dict(values or {}), s)
         fam.check_values(vals, s)
+        fam.check_used(vals, s, [scheme])
         params = fam.make_params(vals, dtype)
         fam.check_params(params, s, scheme, block=block)
         return fam.system(scheme, s, block=block), params
@@ -246,7 +324,7 @@ class WithSchemeKnobs(Family):
     def __init__(self, base: Family, scheme):
         self.base, self.scheme_obj = base, scheme
         for attr in ("name", "output_names", "config_groups", "estimators", "varying_delay",
-                     "block_lines", "shape_keys"):
+                     "block_lines", "shape_keys", "rule_knobs", "plant_config"):
             setattr(self, attr, getattr(base, attr))
         self.own = KnobTable(family=f"{base.name}+{scheme.name}", knobs=tuple(scheme.knobs))
         clash = [k.name for k in scheme.knobs if k.name in base.table]

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from typing import Mapping
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -77,27 +76,27 @@ TABLE = KnobTable(family="scalar", knobs=(
     Knob("reference.phase", 0.0, unit="rad", label="sine phase", place="ref.phase"),
     # -- a time-varying true delay (plant.delay.varying=true) ------------------------------
     Knob("plant.delay.amp", 0.0, unit="s", label="delay oscillation amplitude", group="delay",
-         place="delay.amp"),
+         activates=True, place="delay.amp"),
     Knob("plant.delay.period", 1.0, unit="s", label="delay oscillation period", lo=0.0,
          open_lo=True, group="delay", place="delay.period"),
     Knob("plant.delay.phase", 0.0, unit="rad", label="delay oscillation phase", group="delay",
          place="delay.phase"),
     Knob("plant.delay.jitter", 0.0, unit="s", label="delay jitter half-width", lo=0.0,
-         group="delay", place="delay.jitter"),
+         group="delay", activates=True, place="delay.jitter"),
     Knob("plant.delay.seed", 0, kind="seed", label="delay jitter / walk seed", lo=0,
          hi=2 ** 32 - 1, group="delay", place="delay.key"),
     Knob("plant.delay.levels", (), kind="vector", unit="s", label="delay step level", lo=0.0,
-         group="delay", place="delay.levels"),
+         group="delay", activates=True, place="delay.levels"),
     Knob("plant.delay.times", (), kind="vector", unit="s", label="delay step time",
          group="delay", place="delay.times"),
     Knob("plant.delay.rate", 0.0, unit="s/s", label="delay ramp rate", group="delay",
-         place="delay.rate"),
+         activates=True, place="delay.rate"),
     Knob("plant.delay.ramp_start", 0.0, unit="s", label="delay ramp start", group="delay",
          place="delay.ramp_start"),
     Knob("plant.delay.ramp_end", 0.0, unit="s", label="delay ramp end", group="delay",
          place="delay.ramp_end"),
     Knob("plant.delay.walk", 0.0, unit="s/√s", label="delay random-walk intensity", lo=0.0,
-         group="delay", place="delay.walk"),
+         group="delay", activates=True, place="delay.walk"),
     Knob("plant.delay.walk_bound", 0.0, unit="s", label="delay random-walk bound", lo=0.0,
          group="delay", place="delay.walk_bound"),
     # -- an online delay estimator (estimator=<kind>) --------------------------------------
@@ -177,27 +176,6 @@ def make_params(values: Mapping, dtype=jnp.float64) -> Params:
                   g("sim.tail_fraction"), dp, ep)
 
 
-def make_batch(columns: Mapping, dtype=jnp.float64) -> Params:
-    """Batched Params from columns: scalar knobs as (S,) arrays (or scalars, broadcast),
-    vector knobs as (S, L) or (L,) arrays."""
-    S = 1
-    for k, v in columns.items():
-        shp = jnp.shape(v)
-        if k in SCALAR_KNOBS and len(shp) >= 1:
-            S = max(S, shp[0])
-        if k in VECTOR_KNOBS and len(shp) == 2:
-            S = max(S, shp[0])
-    cols = {}
-    for k, v in columns.items():
-        v = jnp.asarray(v, jnp.uint32 if k == "plant.delay.seed" else dtype)
-        if k in VECTOR_KNOBS:
-            v = jnp.broadcast_to(v, (S,) + v.shape[-1:]) if v.ndim == 1 else v
-        else:
-            v = jnp.broadcast_to(v, (S,))
-        cols[k] = v
-    return jax.vmap(lambda c: make_params(c, dtype))(cols)
-
-
 class ScalarFamily(Family):
     """Scalar LTI plants (the DC motor of Table II and its kin); every scheme."""
 
@@ -208,6 +186,8 @@ class ScalarFamily(Family):
     estimators = True
     varying_delay = True
     block_lines = True
+    rule_knobs = {"controller.lam": (("controller.kp", "controller.ki"),
+                                     "the PI gains by the double-pole rule")}
 
     def groups(self, structure: Mapping) -> tuple:
         return groups(bool(structure.get("plant.delay.varying", False)),
@@ -282,3 +262,9 @@ FT_NAMES = {"observer.L": "controller.ft.L", "observer.eps": "controller.ft.eps"
             "observer.lam": "controller.ft.lam", "r": "controller.r"}
 
 FAMILY = ScalarFamily()
+
+
+def make_batch(columns: Mapping, dtype=jnp.float64) -> Params:
+    """Batched Params from columns (:meth:`fpjax.families.base.Family.make_batch`): scalar
+    knobs as (S,) arrays (or scalars, broadcast), vector knobs as (S, L) or (L,) arrays."""
+    return FAMILY.make_batch(columns, dtype)

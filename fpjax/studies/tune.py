@@ -48,7 +48,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from fpjax.knobs import whole_number as _whole
+from fpjax.knobs import GROUP_NEEDS, whole_number as _whole
 from fpjax.validate import FpjaxInputError
 
 DTYPES = ("float64", "float32")
@@ -330,8 +330,6 @@ def scalar_knobs(family, structure: Mapping) -> list:
             if not k.structural and k.kind == "float" and (not k.group or k.group in groups)]
 
 
-_GROUP_NEEDS = {"delay": "a time-varying true delay (plant.delay.varying=true)",
-                "estimator": "an online delay estimator (estimator.name other than none)"}
 
 
 def _not_here(family, knob: str) -> str:
@@ -339,49 +337,10 @@ def _not_here(family, knob: str) -> str:
     if k is None:
         return f"{knob} is not a setting of plant family {family.name}"
     if k.group and not k.structural and k.kind == "float":
-        return f"{knob} exists only with {_GROUP_NEEDS.get(k.group, k.group)}"
+        need = GROUP_NEEDS.get(k.group)
+        return f"{knob} exists only with " + (f"{need[0]} ({need[1]})" if need else k.group)
     return (f"{knob} is not a number a tuning run can vary (a {k.kind}"
             + (", structural" if k.structural else "") + " setting)")
-
-
-def batch_builder(family) -> Callable:
-    """``columns -> batched params`` for ``family``: every column broadcast to the batch (scalar
-    knobs to ``(S,)``, vector knobs to ``(S, L)``), then ``vmap(family.make_params)``."""
-    if family.name == "scalar":
-        from fpjax.families.scalar import make_batch
-
-        return make_batch
-
-    def make_batch(columns, dtype):
-        import jax
-        import jax.numpy as jnp
-
-        kinds = {k.name: k.kind for k in family.table}
-        S = 1
-        for k, v in columns.items():
-            shp = jnp.shape(v)
-            if (kinds.get(k) == "vector" and len(shp) == 2) or (kinds.get(k) != "vector"
-                                                                and len(shp) >= 1):
-                S = max(S, shp[0])
-        cols = {}
-        for k, v in columns.items():
-            v = jnp.asarray(v, jnp.uint32 if kinds.get(k) == "seed" else dtype)
-            if kinds.get(k) == "vector":
-                cols[k] = jnp.broadcast_to(v, (S,) + v.shape[-1:]) if v.ndim == 1 else v
-            else:
-                cols[k] = jnp.broadcast_to(v, (S,))
-        return jax.vmap(lambda c: family.make_params(c, dtype))(cols)
-
-    return make_batch
-
-
-def _observer_use(family, scheme: str, structure: Mapping) -> str:
-    """``"sanz"`` / ``"finite_time"``: the disturbance predictor the loop runs; ``""``: none."""
-    from fpjax import schemes
-
-    if not schemes.get(scheme).uses_disturbance_predictor:
-        return ""
-    return str(structure.get("controller.disturbance", "sanz"))
 
 
 def inert_reason(family, scheme: str, structure: Mapping, knob: str) -> str | None:
@@ -393,7 +352,7 @@ def inert_reason(family, scheme: str, structure: Mapping, knob: str) -> str | No
     if knob in own and knob not in sch.tunable:
         return (f"scheme {sch.name} does not declare {knob} tunable (its tunable knobs: "
                 f"{list(sch.tunable)})")
-    obs = _observer_use(family, scheme, structure)
+    obs = family.disturbance_predictor(scheme, structure)
     if knob == "controller.p0":
         if not obs:
             return (f"controller {scheme} has no disturbance observer, so controller.p0 (its "
@@ -412,13 +371,17 @@ def inert_reason(family, scheme: str, structure: Mapping, knob: str) -> str | No
     return None
 
 
-def _lam_inert(family, base: Mapping, tuned) -> str | None:
-    """The double-pole rate λ sets kp and ki only where they are not given (scalar family)."""
-    given = [k for k in ("controller.kp", "controller.ki") if k in base or k in tuned]
-    if family.name == "scalar" and len(given) == 2:
-        return ("controller.lam only sets the PI gains by the double-pole rule, and both "
-                "controller.kp and controller.ki are given or tuned: tune those, or leave them "
-                "unset (null) to tune the rule's rate")
+def _rule_inert(family, knob: str, base: Mapping, tuned) -> str | None:
+    """A rate knob sets others by a rule only where they are not given (the family's
+    ``rule_knobs``: the scalar family's controller.lam sets kp and ki)."""
+    rule = dict(family.rule_knobs).get(knob)
+    if rule is None:
+        return None
+    sets, what = rule
+    if all(k in base or k in tuned for k in sets):
+        return (f"{knob} only sets {what}, and {'both' if len(sets) == 2 else 'all of'} "
+                f"{' and '.join(sets)} are given or tuned: tune those, or leave them unset "
+                "(null) to tune the rule's rate")
     return None
 
 
@@ -460,8 +423,8 @@ def _param_specs(spec, family, structure, base, scheme, n) -> tuple:
         where = f"{n['params']}.{knob}"
         if knob not in known:
             raise FpjaxInputError(f"{where}: {_not_here(family, knob)}; choose from {known}")
-        why = inert_reason(family, scheme, structure, knob) or (
-            _lam_inert(family, base, [k for k, _ in items]) if knob == "controller.lam" else None)
+        why = (inert_reason(family, scheme, structure, knob)
+               or _rule_inert(family, knob, base, [k for k, _ in items]))
         if why:
             raise FpjaxInputError(f"{where}: {why}")
         init = v.get("init")
@@ -492,30 +455,6 @@ def _ranges(spec, family, structure, n) -> dict:
     return out
 
 
-def _resolve_block(raw, dt, hs, structure, n) -> int:
-    """Delay lines in blocks: ``auto`` (0 with a time-varying delay or an estimator); an
-    integer is checked against every delay training can reach."""
-    from fpjax.validate import block_for, check_block
-
-    varying = bool(structure.get("plant.delay.varying", False))
-    estimator = str(structure.get("estimator.name", "none")) != "none"
-    if str(raw) == "auto":
-        if varying or estimator or not hs:
-            return 0
-        return block_for(min(float(np.min(v)) for v in hs.values()), dt)
-    block = int(raw)
-    if block > 1 and varying:
-        raise FpjaxInputError(f"{n['block']} needs a constant delay: set {n['block']}=0 (or "
-                              "auto) with a time-varying delay")
-    if block > 1 and estimator:
-        raise FpjaxInputError(f"{n['block']} needs a constant model delay: set {n['block']}=0 "
-                              "(or auto) with an estimator")
-    if hs and block > 1:
-        key = min(hs, key=lambda k: float(np.min(hs[k])))
-        check_block(block, hs[key], dt=dt, key=key, block_key=n["block"])
-    return block if block > 1 else 0
-
-
 def _train_block(raw, dt, base, specs, ranges, structure, n) -> int:
     """The block must fit every delay training can reach: the base ones, the low ends of the
     sampled ranges, and the lower bound of a tuned delay (an unbounded tuned delay: per-step
@@ -532,7 +471,12 @@ def _train_block(raw, dt, base, specs, ranges, structure, n) -> int:
                 vals += [float(s.low), float(s.init)]
         if vals:
             hs[k] = np.asarray(vals)
-    return _resolve_block(raw, dt, hs, structure, n)
+    from fpjax.validate import resolve_block
+
+    return resolve_block(raw, hs, dt=dt,
+                         varying=bool(structure.get("plant.delay.varying", False)),
+                         estimator=str(structure.get("estimator.name", "none")) != "none",
+                         key=n["block"])
 
 
 # ------------------------------------------------------------------------------------------
@@ -559,6 +503,7 @@ def prepare(spec: TuneSpec, names: Mapping | None = None) -> dict:
     except KeyError as err:
         raise FpjaxInputError(str(err.args[0]) if err.args else str(err)) from None
     family.check_values(base, structure)
+    family.check_used(base, structure, [scheme])
     ranges = _ranges(spec, family, structure, n)
     specs = _param_specs(spec, family, structure, base, scheme, n)
     knobs = scalar_knobs(family, structure)
@@ -590,7 +535,7 @@ def prepare(spec: TuneSpec, names: Mapping | None = None) -> dict:
     block = _train_block(st["block"], dt, base, specs, ranges, structure, n)
     system = family.system(scheme, structure, block=block)
     # the family's batches, in training and held out
-    make_batch = batch_builder(family)
+    make_batch = family.make_batch
     init_vals = {s.knob: s.init for s in specs}
     # Concrete check of the ends of the ranges and of the initial values before compiling.
     probe = {k: jnp.stack([lo[k], hi[k]]) for k in sampler.knobs}
@@ -719,7 +664,7 @@ def _held_out(P, value_sets, log=None):
     cols = tu.sample_columns(P["sampler"], jax.random.PRNGKey(ev["seed"]), ev["n"], P["lo"],
                              P["hi"], dtype)
     base = tu.base_arrays(P["base"], dtype)
-    build = P["make_batch"] or batch_builder(family)
+    build = P["make_batch"] or family.make_batch
     for vals in value_sets:
         family.check_params(build({**base, **cols, **{k: jnp.asarray(v, dtype)
                                                       for k, v in vals.items()}}, dtype),
@@ -757,8 +702,9 @@ def evaluate(spec: TuneSpec, values: Mapping | None = None, *, names: Mapping | 
 # The tuning run
 # ------------------------------------------------------------------------------------------
 def tuned_yaml(P, values: Mapping, note: str) -> str:
-    """A ``# @package _global_`` config that pins the controller (and, for another family than
-    the scalar one, the plant) and the tuned values, with the structure they were tuned for."""
+    """A ``# @package _global_`` config that pins the controller (and, for a family with one
+    plant config, ``Family.plant_config``, the plant) and the tuned values, with the structure
+    they were tuned for."""
     import yaml
 
     nested: dict = {}
@@ -778,8 +724,8 @@ def tuned_yaml(P, values: Mapping, note: str) -> str:
     body = yaml.dump(nested, default_flow_style=False, allow_unicode=True, sort_keys=False)
     est = str(s.get("estimator.name", "none"))  # an estimator travels with its tuned gains
     extra = f"\n  - override /estimator: {est}" if est != "none" else ""
-    if P["family"].name != "scalar":
-        extra = f"\n  - override /plant: {P['family'].name}" + extra
+    if P["family"].plant_config:
+        extra = f"\n  - override /plant: {P['family'].plant_config}" + extra
     return (f"# @package _global_\n# {note}\n# use: fpjax-sim --config-dir <this run dir> "
             f"+tuned=<name>   (also fpjax-sweep)\ndefaults:\n  - override /controller: "
             f"{P['scheme']}{extra}\n\n{body}")
