@@ -276,6 +276,10 @@ def _run(system, params, T: float, *, record_every: int = 0, checkpoint_every: i
     acc0 = _acc_init(n_out, system.m, dtype, with_est)
     ps, pa = _Packer(state0), _Packer(acc0)
 
+    if record_every:
+        from fpjax.validate import check_record_every
+
+        record_every = check_record_every(record_every, T, dt, block=D)
     block = record_every or checkpoint_every
     if D and block % D:
         raise ValueError(f"record_every / checkpoint_every = {block} must be a multiple of the "

@@ -156,3 +156,30 @@ def test_bad_schemes_are_refused_naming_the_setting(my_lab, tmp_path):
                       "+controller.mine.beta=1"))
     with pytest.raises(FpjaxInputError, match="controller 'my_predictor' for plant=uav"):
         plan(_cli_cfg("controller._target_=my_lab.schemes.my_predictor", "plant=uav"))
+
+
+def test_readme_scheme_is_tuned_from_the_cli_on_its_own_knob(my_lab, tmp_path):
+    """fpjax-tune on the README's scheme by `_target_`, its declared knob among the tuned ones:
+    the knob moves, the tuned file holds it, the loss history is finite."""
+    import json
+
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from fpjax.cli.paths import config_dir
+    from fpjax.cli.tune import run_cfg
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=config_dir(), version_base=None):
+        cfg = compose("tune", overrides=[
+            "controller._target_=my_lab.schemes.my_predictor", "+controller.mine.alpha=0.5",
+            "+tune.params.controller.mine.alpha={}", "T=2", "tune.steps=2", "tune.batch=2",
+            "eval.n=2", "tune.log_every=0", "tune.uncertainty.ranges.plant.h=[0.8,1.2]",
+            "plots=false", "sim.block=0"])
+    obj = run_cfg(cfg, tmp_path)
+    hist = json.loads((tmp_path / "history.json").read_text())
+    assert len(hist["loss"]) == 2 and np.isfinite(hist["loss"]).all() and np.isfinite(obj)
+    tuned = (tmp_path / "tuned" / "tuned.yaml").read_text()
+    assert "alpha" in tuned
+    alpha = float(re.search(r"alpha:\s*([-+0-9.eE]+)", tuned).group(1))
+    assert np.isfinite(alpha) and alpha != 0.5

@@ -353,9 +353,9 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
         check_record_every(rep["record_every"], T, dt, key=n["report.record_every"], T_key=n["T"])
     stability = st["stability"]
     if stability and stability != "spectrum":  # (the spectrum needs no horizon)
-        hs = [np.asarray(cols[k], float) for k in ("plant.h", "controller.h") if k in cols]
-        if fam.name != "scalar":
-            hs = [np.asarray(base.get("plant.h", 0.0), float)] + hs
+        # the delays: swept (a column) or set once (the base scenario)
+        hs = [np.asarray(cols[k] if k in cols else base[k], float)
+              for k in ("plant.h", "controller.h") if k in cols or k in base]
         top = float(max(np.max(h) for h in hs)) if hs else 0.0
         if "plant.delay.amp" in cols:
             top += float(np.max(np.abs(cols["plant.delay.amp"])))
