@@ -28,7 +28,7 @@ from fpjax.stability import (MARGINAL, REACH_TOL, STABLE, UNDETERMINED, UNSTABLE
 from fpjax.validate import FpjaxInputError
 
 SCHEMES = ("pi", "fsa", "lechappe", "du", "proposed")
-DT = 0.02
+DT = 0.04  # coarse: the dense oracle's matrix has a few hundred rows (eig per cell)
 CAP = 2 + int(round(3.0 / DT))  # delays (true and model) up to 3 s
 T = 24.0  # >= 8 × the longest delay the buffers hold (the trajectory estimate)
 # scalar family (Table II's plant, mismatched): delay × ĥ/h, crossing stable and unstable
@@ -126,7 +126,7 @@ def test_spectrum_equals_the_dense_eigenvalues_scalar(scalar_case):
 def test_the_scalar_grid_crosses_stable_and_unstable():
     """Over the five schemes the scalar grid holds stable and unstable cells (the comparison
     above is not one-sided)."""
-    loop = fpjax.closed_loop("lechappe", n=1, m=1, dt=DT, capacity=CAP)
+    loop = fpjax.closed_loop("lechappe", n=1, m=1, dt=DT, capacity=CAP, r=1)
     K = loop.capacity
     parts = exact_parts(loop)
     s = [exact_sigma(parts, scalar_params(h, r), K)[0] for h, r in SCALAR_GRID]
@@ -208,9 +208,12 @@ def test_bad_stability_values_fail_before_compiling():
         batch_simulator(vd, T, stability="spectrum")(P)
 
 
+DT_PI = 0.02  # the sampled loop's σ approaches the continuous one's as O(dt)
+
+
 @pytest.fixture(scope="module")
 def pi_case():
-    loop = fpjax.closed_loop("pi", n=1, m=1, dt=DT, capacity=CAP)
+    loop = fpjax.closed_loop("pi", n=1, m=1, dt=DT_PI, capacity=2 + int(round(2.2 / DT_PI)))
     pts = [(kp, h) for kp in (1e-3, 2e-3) for h in (0.3, 0.8, 1.4, 2.0)]
     P = stack([dcmotor_params(kp=kp, h=h) for kp, h in pts])
     g, _ = jax.jit(jax.vmap(lambda p: spectrum(loop, p)))(P)
@@ -230,15 +233,15 @@ def test_pi_spectrum_against_the_continuous_dde_roots(pi_case):
         A0 = np.array([[a, 0.0], [1.0, 0.0]])
         A1 = np.array([[-b * kp, -b * ki], [0.0, 0.0]])
         sys_ = tdcpy.RDDE(A=np.stack([A0, A1], axis=-1), hA=np.array([0.0, h]))
-        s0 = float(tdcpy.spectral_abscissa(sys_, r=-5.0))
-        assert abs(s - s0) <= 2.0 * DT * (1.0 + abs(s0)), (kp, h, s, s0)
+        s0 = float(tdcpy.spectral_abscissa(sys_, r=-1.5))  # every rightmost root here > -1 1/s
+        assert abs(s - s0) <= 2.0 * DT_PI * (1.0 + abs(s0)), (kp, h, s, s0)
         signs.add(np.sign(s0))
     assert signs == {-1.0, 1.0}
 
 
 def test_block_lines_have_the_same_spectrum():
-    """Block-mode delay lines (D = 5: the ring rounds up to 155 slots, k0 = lcm(152, 5)) give
-    the spectrum of the per-step lines."""
+    """Block-mode delay lines (D = 5: the ring of 77 slots rounds up to 80, k0 = lcm(77, 5))
+    give the spectrum of the per-step lines."""
     P = stack([scalar_params(h, r) for h, r in ((0.4, 1.0), (1.0, 1.5), (2.0, 0.5))])
     out = []
     for block in (0, 5):
