@@ -46,8 +46,9 @@ def _pair(h, hm):
 def test_block_loop_equals_per_step_loop(scheme):
     kw = dict(n=1, m=1, dt=DT, capacity=CAP, r=1)
     P = _pair(0.305, 0.3)  # fractional true delays; whole-step, then fractional model delay
-    ref, _, _ = batch_simulator(fpjax.closed_loop(scheme, **kw), T)(P)
-    got, _, _ = batch_simulator(fpjax.closed_loop(scheme, block=D, **kw), T)(P)
+    # (σ of block lines: tests/test_spectrum.py::test_block_lines_have_the_same_spectrum)
+    ref, _, _ = batch_simulator(fpjax.closed_loop(scheme, **kw), T, stability=False)(P)
+    got, _, _ = batch_simulator(fpjax.closed_loop(scheme, block=D, **kw), T, stability=False)(P)
     for name in ("iae", "ise", "rms_e_tail", "max_abs_e_tail"):
         a, b = np.asarray(getattr(ref, name)), np.asarray(getattr(got, name))
         # steps only: the same operations in the same order, bit for bit
@@ -61,8 +62,8 @@ def test_block_trace_no_recompile_and_record_multiple():
     kw = dict(n=1, m=1, dt=DT, capacity=CAP, r=1)
     step_sys = fpjax.closed_loop("proposed", **kw)
     blk_sys = fpjax.closed_loop("proposed", block=D, **kw)
-    f = jax.jit(lambda p: simulate(blk_sys, p, T, record_every=2 * D))
-    want = jax.jit(lambda p: simulate(step_sys, p, T, record_every=2 * D))(
+    f = jax.jit(lambda p: simulate(blk_sys, p, T, record_every=2 * D, stability=False))
+    want = jax.jit(lambda p: simulate(step_sys, p, T, record_every=2 * D, stability=False))(
         dcmotor_params(h=0.4, p0=1.0))
     got = f(dcmotor_params(h=0.4, p0=1.0))
     np.testing.assert_allclose(np.asarray(got.trace.x), np.asarray(want.trace.x), rtol=1e-11)

@@ -239,9 +239,9 @@ def test_vmap_equals_python_loop_and_compiles_once():
             _motor(h=0.8, h_model=0.7, ki=1e-3, p0=1.0, reference=steps_reference((650.0,), ())),
             _motor(h=1.2, da=0.1, db=80.0, d=3.0, reference=sine_reference(600.0, 50.0, 0.5)),
             _motor(h=0.05, lam=2.0)]
-    fn = batch_simulator(sys, T)
+    fn = batch_simulator(sys, T, stability=False)  # (σ: tests/test_spectrum.py)
     met, acc, _ = fn(stack(scen))
-    single = jax.jit(lambda p: simulate(sys, p, T).metrics)
+    single = jax.jit(lambda p: simulate(sys, p, T, stability=False).metrics)
     for i, p in enumerate(scen):
         m1 = single(p)
         for name in ("rms_e_tail", "rms_e1_tail", "iae", "ise"):
@@ -277,7 +277,7 @@ def test_matches_independent_numpy_implementation_for_every_scheme():
             rp = steps_reference((700.0, 300.0), (6.0,)) if ref == "steps" else sine_reference()
             p = scalar_params(a=a, b=b, da=-0.2 * a, db=0.2 * b, d=5.0, h=0.7, p0=2.0,
                               reference=rp)
-            got = jax.jit(lambda p: simulate(sys, p, T).metrics)(p)
+            got = jax.jit(lambda p: simulate(sys, p, T, stability=False).metrics)(p)
             for name in ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae", "ise"):
                 np.testing.assert_allclose(np.asarray(getattr(got, name))[0],
                                            np.asarray(want[name])[0], rtol=1e-9,
@@ -287,7 +287,7 @@ def test_matches_independent_numpy_implementation_for_every_scheme():
 def test_paper_lechappe_sine_numbers_and_prop1():
     """the README's Table II study: [4] on the sine, Table II, dt = 1 ms, T = 100 s: e ≈ 17.2, e1 ≈ 11.5."""
     sys = fpjax.closed_loop("lechappe", n=1, m=1, dt=1e-3, capacity=1100)
-    m = jax.jit(lambda p: simulate(sys, p, 100.0).metrics)(dcmotor_params())
+    m = jax.jit(lambda p: simulate(sys, p, 100.0, stability=False).metrics)(dcmotor_params())
     assert abs(float(m.rms_e_tail[0]) - 17.17) < 0.05
     assert abs(float(m.rms_e1_tail[0]) - 11.48) < 0.05
 
@@ -297,13 +297,13 @@ def test_divergence_is_flagged_frozen_and_isolated():
     sys = fpjax.closed_loop("proposed", n=1, m=1, dt=dt, capacity=200, r=2)
     bad = dcmotor_params(p0=10.0)  # the seed's literal setting diverges (the README's analysis of the seed setting's inner loop)
     good = dcmotor_params(p0=1.0, db=0.0)
-    fn = batch_simulator(sys, T)
+    fn = batch_simulator(sys, T, stability=False)
     met, acc, _ = fn(stack([bad, good]))
     assert bool(met.diverged[0]) and not bool(met.diverged[1])
     assert 2.0 < float(met.t_diverge[0]) < 10.0
     assert np.all(np.isfinite(np.asarray(acc.ise)))
     assert np.isnan(float(met.rms_e_tail[0, 0]))
-    alone = jax.jit(lambda p: simulate(sys, p, T).metrics)(good)
+    alone = jax.jit(lambda p: simulate(sys, p, T, stability=False).metrics)(good)
     # isolated: the diverged neighbour leaks nothing (a batched and an unbatched program may
     # contract multiply-adds differently in XLA, so round-off, not bits)
     np.testing.assert_allclose(np.asarray(met.ise)[1], np.asarray(alone.ise), rtol=1e-13)
@@ -314,7 +314,7 @@ def test_float32_runs_in_float32_and_agrees_with_float64():
     sys = fpjax.closed_loop("lechappe", n=1, m=1, dt=dt, capacity=150)
     p64 = dcmotor_params()
     p32 = fpjax.cast(p64, jnp.float32)
-    f = jax.jit(lambda p: simulate(sys, p, T, record_every=10))
+    f = jax.jit(lambda p: simulate(sys, p, T, record_every=10, stability=False))
     r64, r32 = f(p64), f(p32)
     assert r32.trace.x.dtype == jnp.float32 and r64.trace.x.dtype == jnp.float64
     np.testing.assert_allclose(np.asarray(r32.metrics.iae), np.asarray(r64.metrics.iae),

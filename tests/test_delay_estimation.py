@@ -97,7 +97,8 @@ def _motor(**kw):
 
 
 def _run(loop, p, T, rec=1):
-    return jax.jit(lambda p: simulate(loop, p, T, record_every=rec))(p)
+    # (metrics and traces only: no σ measured)
+    return jax.jit(lambda p: simulate(loop, p, T, record_every=rec, stability=False))(p)
 
 
 def test_delay_profiles_steps_ramp_walk_reproducible_and_bounded():
@@ -177,9 +178,10 @@ def test_paper_lechappe_numbers_through_the_time_varying_path():
     """README's [4] sine numbers (rms e 17.17, e1 11.48, dt = 1 ms, T = 100 s) through the
     estimator path at the true constant delay."""
     loop = fpjax.closed_loop("lechappe", n=1, m=1, dt=1e-3, capacity=1100, estimator="timestamp")
-    m = jax.jit(lambda p: simulate(loop, p, 100.0).metrics)(_motor(estimator=dict(quantum=0.0)))
+    m = jax.jit(lambda p: simulate(loop, p, 100.0, stability=False).metrics)(
+        _motor(estimator=dict(quantum=0.0)))
     fixed = fpjax.closed_loop("lechappe", n=1, m=1, dt=1e-3, capacity=1100)
-    w = jax.jit(lambda p: simulate(fixed, p, 100.0).metrics)(_motor())
+    w = jax.jit(lambda p: simulate(fixed, p, 100.0, stability=False).metrics)(_motor())
     np.testing.assert_allclose(float(m.rms_e_tail[0]), float(w.rms_e_tail[0]), rtol=1e-9)
     assert abs(float(m.rms_e_tail[0]) - 17.17) < 0.005
     assert abs(float(m.rms_e1_tail[0]) - 11.48) < 0.005

@@ -188,7 +188,7 @@ def test_loop_step_jvp_is_finite_everywhere(eps):
     # the gradient of a whole run with respect to the gains is finite as well
     def cost(L, e_):
         q = p._replace(observer=p.observer._replace(L=L, eps=e_))
-        return simulate(sys, q, 3.0).metrics.ise[0]
+        return simulate(sys, q, 3.0, stability=False).metrics.ise[0]
     g = jax.jit(jax.grad(cost, argnums=(0, 1)))(jnp.asarray(10.0), jnp.asarray(eps))
     assert all(np.isfinite(float(v)) for v in g)
 
@@ -208,14 +208,15 @@ def test_closed_loop_recovers_d1_at_steady_state():
 def test_no_recompilation_across_gains_and_default_is_sanz():
     sys = fpjax.closed_loop("du", n=1, m=1, dt=1e-2, capacity=120, r=1,
                             disturbance="finite_time")
-    fn = batch_simulator(sys, 5.0)
+    fn = batch_simulator(sys, 5.0, stability=False)
     lam2 = (1.2, 1.6, 2.5, 3.0, 5.0, 8.0)
     m1, _, _ = fn(stack([dcmotor_params(ft_L=1.0), dcmotor_params(ft_L=30.0, ft_eps=1e-5)]))
     m2, _, _ = fn(stack([dcmotor_params(ft_L=3.0, ft_lam=lam2), dcmotor_params(ft_eps=0.1)]))
     assert fn._cache_size() == 1
     assert len(set(np.round(np.concatenate([np.asarray(m1.iae), np.asarray(m2.iae)]).ravel(), 9).tolist())) == 4
     # the finite-time gains do not touch [5]'s predictor
-    sanz = batch_simulator(fpjax.closed_loop("du", n=1, m=1, dt=1e-2, capacity=120, r=1), 5.0)
+    sanz = batch_simulator(fpjax.closed_loop("du", n=1, m=1, dt=1e-2, capacity=120, r=1), 5.0,
+                           stability=False)
     a, _, _ = sanz(stack([dcmotor_params(p0=1.0, ft_L=1.0), dcmotor_params(p0=1.0, ft_L=50.0)]))
     assert np.asarray(a.iae)[0, 0] == np.asarray(a.iae)[1, 0]
 

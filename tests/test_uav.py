@@ -26,7 +26,9 @@ def sim_fn(scheme, T, record_every=0):
     key = (scheme, T, record_every)
     if key not in _FNS:
         loop = uav.uav_loop(scheme, dt=DT, capacity=CAP)
-        _FNS[key] = jax.jit(lambda p: simulate(loop, p, T, record_every=record_every))
+        # (no σ: the tangent's compile is not what these tests check)
+        _FNS[key] = jax.jit(lambda p: simulate(loop, p, T, record_every=record_every,
+                                               stability=False))
     return _FNS[key]
 
 
@@ -166,7 +168,7 @@ from fpjax.families.uav import make_batch as uav_make_batch
 from fpjax.batch import simulator as batch_simulator
 from fpjax.validate import capacity_for
 loop = uav.uav_loop("proposed", dt=0.01, capacity=capacity_for(2.0, 0.01))
-fn = batch_simulator(loop, 2.0)
+fn = batch_simulator(loop, 2.0, stability=False)
 hs = np.linspace(0.0, 1.5, 1000)
 m1 = fn(uav_make_batch({**uav.DEFAULTS, "plant.h": hs}))[0]
 m2 = fn(uav_make_batch({**uav.DEFAULTS, "plant.h": hs[::-1] * 0.9}))[0]
