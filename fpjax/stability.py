@@ -583,11 +583,17 @@ def _eig_host(H):
 
 
 def ritz(H):
-    """Eigenvalues and unit eigenvectors of the square part of ``H`` (any batch shape), on the
-    host (``numpy.linalg.eig`` through a callback: every backend, any batch)."""
+    """Eigenvalues and unit eigenvectors of the square part of ``H`` (any batch shape). On the
+    CPU backend by XLA's own LAPACK eigensolver (``jnp.linalg.eig``, inside the program: no
+    host callback, which with several XLA host devices can hang in the BLAS library when the
+    devices call back at once); on other backends on the host (``numpy.linalg.eig`` through a
+    callback: every backend, any batch)."""
     m = H.shape[-1]
     Hs = H[..., :m, :]
     ctype = jnp.complex128 if H.dtype == jnp.float64 else jnp.complex64
+    if jax.default_backend() == "cpu":
+        w, v = jnp.linalg.eig(Hs)
+        return w.astype(ctype), v.astype(ctype)
     shapes = (jax.ShapeDtypeStruct(Hs.shape[:-1], ctype), jax.ShapeDtypeStruct(Hs.shape, ctype))
     return jax.pure_callback(
         lambda a: tuple(np.asarray(r, ctype) for r in _eig_host(a)), shapes, Hs,
