@@ -137,12 +137,22 @@ def test_growth_rate_gradient_matches_finite_differences():
         return simulate(loop, p, 12.0, checkpoint_every=1000,
                         stability="trajectory").metrics.growth_rate
 
-    kp, e = 1.342e-3, 1e-6
-    f, g = jax.jit(sig), jax.jit(jax.grad(sig))
-    fd = (f(kp * (1 + e)) - f(kp * (1 - e))) / (2 * kp * e)
-    np.testing.assert_allclose(float(g(kp)), float(fd), rtol=1e-5)
     nums = objective_nums(sigma_weight=10.0, sigma_margin=1.0)
-    term = jax.grad(lambda k: sigma_term(sig(k), nums))(kp)
+
+    def sig_and_term(kp):
+        s = sig(kp)
+        return jnp.stack([s, sigma_term(s, nums)])
+
+    @jax.jit
+    def value_and_jacobian(kp):  # one program: σ and the term, and d/dkp of both (reverse mode)
+        y, back = jax.vjp(sig_and_term, kp)
+        return y, jax.vmap(back)(jnp.eye(2))[0]
+
+    kp, e = 1.342e-3, 1e-6
+    _, (g, term) = value_and_jacobian(kp)
+    fd = (value_and_jacobian(kp * (1 + e))[0][0]
+          - value_and_jacobian(kp * (1 - e))[0][0]) / (2 * kp * e)
+    np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
     assert np.isfinite(float(term)) and float(term) != 0.0
 
 
