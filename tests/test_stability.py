@@ -24,14 +24,38 @@ def _growth(loop, params, T, stability="trajectory"):
             np.asarray(m.verdict))
 
 
-def test_sigma_is_the_rightmost_lambert_w_root_of_the_p_loop():
+PI_CHUNK = 20  # scenarios per call of the shared pi program
+
+
+@pytest.fixture(scope="module")
+def pi_loop():
+    """pi on Table II's plant (delays up to 2.1 s), constant reference, T = 40 s: σ by the
+    trajectory from one program (20 scenarios per call), shared by the tests below."""
+    loop = fpjax.closed_loop("pi", n=1, m=1, dt=1e-3, capacity=2100)
+    fn = batch_simulator(loop, 40.0, stability="trajectory")
+
+    def growth(params):
+        out = []
+        for i in range(0, len(params), PI_CHUNK):
+            m = fn(stack(params[i:i + PI_CHUNK]))[0]
+            out.append([np.asarray(getattr(m, f)) for f in ("growth_rate", "growth_freq",
+                                                             "growth_tol", "verdict")])
+        return tuple(np.concatenate(c) for c in zip(*out))
+
+    return loop, growth
+
+
+PI_REF = steps_reference((700.0,), ())
+
+
+def test_sigma_is_the_rightmost_lambert_w_root_of_the_p_loop(pi_loop):
     """pi scheme with ki = 0 on the true plant of Table II, constant reference:
     x' = a x - c x(t - h), c = b kp; rightmost root s0 = a + W0(-c h e^{-a h}) / h."""
     pts = [(kp, h) for h in (0.3, 0.7, 1.0, 1.5, 2.0) for kp in (2e-4, 1e-3, 2e-3, 4e-3)]
-    loop = fpjax.closed_loop("pi", n=1, m=1, dt=1e-3, capacity=2100)
-    ref = steps_reference((700.0,), ())
-    params = [dcmotor_params(kp=kp, ki=0.0, h=h, reference=ref) for kp, h in pts]
-    sig, om, tol, ver = _growth(loop, params, T=40.0)
+    loop, growth = pi_loop
+    params = [dcmotor_params(kp=kp, ki=0.0, h=h, reference=PI_REF) for kp, h in pts]
+    assert len(params) == PI_CHUNK
+    sig, om, tol, ver = growth(params)
     spec = _growth(loop, params, T=40.0, stability="spectrum")
     signs = set()
     for (kp, h), s, w, t, v, s2, w2 in zip(pts, sig, om, tol, ver, spec[0], spec[1]):
@@ -63,12 +87,30 @@ def test_twin_equals_tangent_on_an_lti_loop():
     assert np.isnan(float(c.growth_rate)) and int(c.verdict) == 3
 
 
+DU = dict(n=1, m=1, dt=1e-3, capacity=1600, r=1)
+
+
+@pytest.fixture(scope="module")
+def du_block():
+    """du with delay lines in blocks of 64 steps, two delays, T = 40 s, a decimated trace and σ
+    by the trajectory: one run shared by the tests below."""
+    loop = fpjax.closed_loop("du", block=64, **DU)
+    p = stack([dcmotor_params(p0=1.0, h=h) for h in (0.3, 1.0)])
+    return loop, p, batch_simulator(loop, 40.0, record_every=512, stability="trajectory")(p)
+
+
+def _grow(m):
+    return tuple(np.asarray(getattr(m, f)) for f in ("growth_rate", "growth_freq", "growth_tol",
+                                                     "verdict"))
+
+
 @pytest.mark.slow
-def test_block_mode_measures_the_same_growth_rate():
-    args = dict(n=1, m=1, dt=1e-3, capacity=1600, r=1)
-    P = [dcmotor_params(p0=1.0, h=h) for h in (0.3, 1.0)]
-    s0 = _growth(fpjax.closed_loop("du", **args), P, 40.0)
-    s1 = _growth(fpjax.closed_loop("du", block=64, **args), P, 40.0)
+def test_block_mode_measures_the_same_growth_rate(du_block):
+    _, p, on = du_block
+    # per-step lines, the same analysis window (the recorded runs round its start to 512 steps)
+    s0 = _grow(batch_simulator(fpjax.closed_loop("du", **DU), 40.0, record_every=512,
+                               stability="trajectory")(p)[0])
+    s1 = _grow(on[0])
     assert np.all(np.abs(s1[0] - s0[0]) <= 3 * np.maximum(s0[2], 1e-3)), (s0, s1)
 
 
@@ -95,16 +137,16 @@ def test_seed_setting_root_and_the_stable_setting():
     assert int(m.verdict) == STABLE and float(m.growth_rate) < -0.1
 
 
-def test_sigma_zero_contour_lies_on_the_pi_delay_margin():
+def test_sigma_zero_contour_lies_on_the_pi_delay_margin(pi_loop):
     """pi_map: per kp, the first true delay with σ > 0 is within one grid cell of the delay
-    margin of the continuous PI loop on the true plant."""
+    margin of the continuous PI loop on the true plant (σ is the free loop's: the reference
+    plays no part)."""
     hs = np.linspace(0.05, 2.0, 40)
     kps = np.geomspace(1e-3, 1e-2, 5)
     lam = 1.0
     ki = lam ** 2 / B
-    loop = fpjax.closed_loop("pi", n=1, m=1, dt=1e-3, capacity=2100)
-    P = [dcmotor_params(kp=kp, ki=ki, h=h) for kp in kps for h in hs]
-    sig = _growth(loop, P, 20.0)[0].reshape(len(kps), len(hs))
+    P = [dcmotor_params(kp=kp, ki=ki, h=h, reference=PI_REF) for kp in kps for h in hs]
+    sig = pi_loop[1](P)[0].reshape(len(kps), len(hs))
     margin = pi_delay_margin(kps, ki, A_T, B_T)
     cell = hs[1] - hs[0]
     for kp, row, hm in zip(kps, sig, margin):
@@ -177,16 +219,14 @@ def test_analysis_window_measures_what_the_whole_run_measures():
     assert part[3][0] == whole[3][0] == UNSTABLE
 
 
-def test_scenario_metrics_and_trace_do_not_depend_on_the_estimate():
-    """With σ the scenario's own scan is split at the window's start; its metrics and its
-    decimated trajectory are those of the run without σ, bit for bit (block lines)."""
-    loop = fpjax.closed_loop("du", n=1, m=1, dt=1e-3, capacity=1100, r=1, block=64)
-    p = stack([dcmotor_params(p0=1.0, h=h) for h in (0.4, 1.0)])
-    on = batch_simulator(loop, 10.0, record_every=512, stability=True)(p)
-    off = batch_simulator(loop, 10.0, record_every=512, stability=False)(p)
+def test_scenario_metrics_and_trace_do_not_depend_on_the_estimate(du_block):
+    """With σ (trajectory) the scenario's own scan is split at the window's start; its metrics
+    and its decimated trajectory are those of the run without σ, bit for bit (block lines)."""
+    loop, p, on = du_block
+    off = batch_simulator(loop, 40.0, record_every=512, stability=False)(p)
     for f in ("rms_e_tail", "iae", "ise", "max_abs_e_tail", "t_diverge"):
         np.testing.assert_array_equal(np.asarray(getattr(on[0], f)), np.asarray(getattr(off[0], f)))
     for a, b in zip(jax.tree_util.tree_leaves(on[2]), jax.tree_util.tree_leaves(off[2])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert np.asarray(on[2].x).shape[1] == 10000 // 512
+    assert np.asarray(on[2].x).shape[1] == 40000 // 512
     assert np.all(np.isfinite(np.asarray(on[0].growth_rate)))
