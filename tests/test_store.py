@@ -228,7 +228,16 @@ def test_a_killed_part_rerun_resumes(tmp_path):
     again = sorted(int(x) for f in tmp_path.glob("calls.*") for x in f.read_text().split())
     assert again == [2 * c for c in range(1, 12, 2) if c not in have]  # only the missing ones
     assert set(first) >= {2 * c for c in have}
-    assert part(0).wait(timeout=120) == 0
+    # part 0/2 (in this process: the store is what is tested) completes the sweep
+    calls = []
+
+    def fn(cols):
+        calls.append(int(cols["a"][0]))
+        return {"y": cols["a"] ** 2}
+
+    with store.Store(tmp_path / "d") as s:
+        s.run(fn, {"a": np.arange(24.0)}, 2, "fp", part=(0, 2), steal=False, progress=False)
+    assert sorted(calls) == [2 * c for c in range(0, 12, 2)]  # its own chunks, once each
     got = run_chunks(tmp_path / "d", lambda c: 1 / 0, {"a": np.arange(24.0)}, 2,
                         fingerprint="fp", progress=False)
     np.testing.assert_array_equal(got["y"], np.arange(24.0) ** 2)
@@ -244,7 +253,7 @@ BASE = ["T=3", "dt=0.01", "h_max=1.5", "controller=pi", "sim.block=0",
         "sweep.progress=false"]
 
 
-def _cfg(*extra):
+def _cfg(*extra, base=BASE):
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
@@ -253,14 +262,15 @@ def _cfg(*extra):
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=config_dir(), version_base=None):
-        return compose("sweep", overrides=[*BASE, *extra])
+        return compose("sweep", overrides=[*base, *extra])
 
 
-def _run(out, *extra):
+def _run(out, *extra, base=BASE):
+    """fpjax-sweep's execute in this process (one XLA device)."""
     from fpjax.cli.sweep import execute
 
     logs = []
-    summary = execute(_cfg(*extra), Path(out), log=logs.append)
+    summary = execute(_cfg(*extra, base=base), Path(out), log=logs.append)
     return summary, "\n".join(logs)
 
 
@@ -493,10 +503,8 @@ def test_joblib_four_parts_equal_the_unsplit_sweep_bitwise(tmp_path):
     assert len(here) + split.stderr.count("nothing to do") == 4
     assert st.status(jobs[0]) == ("complete", "")
     assert (jobs[0] / "report.md").exists() and (tmp_path / "mr" / "report.md").exists()
-    whole = subprocess.run([sys.executable, "-m", "fpjax.cli.sweep", *args,
-                            f"hydra.run.dir={tmp_path / 'whole'}"], env=ENV,
-                           capture_output=True, text=True, cwd=tmp_path, timeout=600)
-    assert whole.returncode == 0, whole.stderr[-3000:]
+    # the unsplit sweep in this process (one device, the parts had one per core)
+    _run(tmp_path / "whole", *args, "report.enabled=false", base=())
     _same_rows(jobs[0], tmp_path / "whole")
     assert len(tables.read_table(jobs[0])["scenario"]) == 16
 
