@@ -274,6 +274,22 @@ def _sweep(outdir, *extra, wait=True, devices=2):
                           timeout=300)
 
 
+def _execute(outdir, *extra):
+    """fpjax-sweep's execute in this process (one XLA device); its log."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from fpjax.cli.paths import config_dir
+    from fpjax.cli.sweep import execute
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=config_dir(), version_base=None):
+        cfg = compose("sweep", overrides=[*ARGS, *extra])
+    logs = []
+    execute(cfg, Path(outdir), log=logs.append)
+    return "\n".join(logs)
+
+
 def _table(d):
     return tables.read_table(d)
 
@@ -302,10 +318,9 @@ def test_killed_sweep_resumes_to_the_uninterrupted_table(tmp_path):
         assert p.stat().st_mtime_ns == stamps[p.name]
 
     straight = tmp_path / "straight"
-    # another chunk size (padded last chunk) and one device instead of two
-    ok = _sweep(straight, "sweep.chunk=7", devices=1)
-    assert ok.returncode == 0, ok.stderr[-2000:]
-    assert "on 1 device(s)" in ok.stderr and "on 2 device(s)" in rerun.stderr
+    # another chunk size (padded last chunk) and one device instead of two (in this process)
+    log = _execute(straight, "sweep.chunk=7")
+    assert "on 1 device(s)" in log and "on 2 device(s)" in rerun.stderr
     a, b = _table(killed), _table(straight)
     assert list(a) == list(b) and len(a["scenario"]) == 40
     for k in a:
