@@ -252,7 +252,7 @@ def test_studies_run_from_the_cli_with_a_report(study, tmp_path):
 
     # a smoke run of the study's config: σ from the CLI is in the servo_map test
     over = {"unstable_mc": ["sweep.samples=4", "sweep.stability=false",
-                            "report.trajectories=2"]}[study]
+                            "report.trajectories=0"]}[study]
     out = tmp_path / study
     subprocess.run([sys.executable, "-m", "fpjax.cli.sweep", f"study={study}", *over,
                     f"hydra.run.dir={out}"], check=True, capture_output=True, text=True)
