@@ -3,7 +3,6 @@ Monte-Carlo keys independent of chunking), knob mapping, the chunked runner, and
 a sweep killed mid-way (SIGKILL of a real process) and rerun equals an uninterrupted run with
 another chunk size and device count, row for row; a finished rerun is a no-op; bad input writes nothing."""
 import json
-import logging
 import os
 import signal
 import subprocess
@@ -347,34 +346,14 @@ def test_killed_sweep_resumes_to_the_uninterrupted_table(tmp_path):
     ("sweep.axes={plant: {h: {values: []}}}", ["empty"]),
     ("sweep.axes={plant: {db_rel: {normal: [0.0, 0.0]}}}", ["std > 0"]),
 ])
-def test_bad_input_clear_message_nothing_written(tmp_path, override, words, monkeypatch, capsys):
+def test_bad_input_clear_message_nothing_written(tmp_path, override, words):
     out = tmp_path / "nothing" / "here"
-    argv = [override, f"hydra.run.dir={out}"]
-    if "hh" in override:  # a real fpjax-sweep process
-        proc = subprocess.run([sys.executable, "-m", "fpjax.cli.sweep", *argv], env=ENV,
-                              capture_output=True, text=True, cwd=tmp_path, timeout=120)
-        rc, err = proc.returncode, proc.stderr
-    else:  # the same entry point in this process (a new process costs a JAX import)
-        from fpjax.cli import sweep as cli
-
-        monkeypatch.chdir(tmp_path)
-        monkeypatch.setattr(sys, "argv", ["fpjax-sweep", *argv])
-        monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # main() may add to it
-        capsys.readouterr()
-        loggers = [logging.getLogger(), logging.getLogger("hydra")]  # Hydra configures them
-        saved = [(lg.handlers[:], lg.level, lg.propagate) for lg in loggers]
-        try:
-            with pytest.raises(SystemExit) as exit_:
-                cli.main()
-        finally:
-            for lg, (handlers, level, propagate) in zip(loggers, saved):
-                lg.handlers[:] = handlers
-                lg.setLevel(level)
-                lg.propagate = propagate
-        rc, err = exit_.value.code, capsys.readouterr().err
-    assert rc == 2, err[-2000:]
-    assert "fpjax: error:" in err
+    proc = subprocess.run([sys.executable, "-m", "fpjax.cli.sweep", override,
+                           f"hydra.run.dir={out}"], env=ENV, capture_output=True, text=True,
+                          cwd=tmp_path, timeout=120)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "fpjax: error:" in proc.stderr
     for w in words:
-        assert w in err
+        assert w in proc.stderr
     assert not (tmp_path / "nothing").exists()
-    assert "Traceback" not in err
+    assert "Traceback" not in proc.stderr
