@@ -44,6 +44,7 @@ from fpjax import families
 from fpjax.knobs import whole_number as _whole
 from fpjax.studies.sweep import axes as sw
 from fpjax.studies.sweep.tables import resolve_metric
+from fpjax.simulate import STABILITY_OPTIONS
 from fpjax.validate import FpjaxInputError, check_horizon, check_record_every, resolve_block
 
 # A study larger than this is refused before its columns are built (10^8 float64 rows of one
@@ -156,7 +157,8 @@ def check_settings(spec: SweepSpec, names: Mapping | None = None) -> dict:
                               f"loop state per chunk with {n['chunk']}=auto): set e.g. "
                               f"{n['chunk_mb']}=128")
     out["chunk_mb"] = mb
-    if spec.stability not in (True, False, "auto", "full", "trajectory", "spectrum"):
+    if not any(spec.stability is o or (isinstance(o, str) and spec.stability == o)
+               for o in STABILITY_OPTIONS):
         raise FpjaxInputError(f"{n['stability']}={spec.stability!r} must be true, false, auto, "
                               "full, trajectory or spectrum")
     out["stability"] = spec.stability
