@@ -36,6 +36,17 @@ def whole_number(value):
     return None
 
 
+def positive_number(value):
+    """A finite float > 0, or None (``True``, ``"abc"``, ``0``, ``nan``, ``inf`` are not)."""
+    if isinstance(value, bool):
+        return None
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) and v > 0 else None
+
+
 def check_positive(name: str, value, hint: str = ""):
     v = float(value)
     if not math.isfinite(v) or v <= 0:

@@ -30,7 +30,6 @@ its way (the CLI: ``sweep.samples``, ``sweep.chunk``, ``sweep.axes``...).
 from __future__ import annotations
 
 import dataclasses
-import math
 import re
 import sys
 import time
@@ -45,7 +44,8 @@ from fpjax.knobs import whole_number as _whole
 from fpjax.studies.sweep import axes as sw
 from fpjax.studies.sweep.tables import resolve_metric
 from fpjax.simulate import STABILITY_OPTIONS
-from fpjax.validate import FpjaxInputError, check_horizon, check_record_every, resolve_block
+from fpjax.validate import (FpjaxInputError, check_horizon, check_record_every, positive_number,
+                            resolve_block)
 
 # A study larger than this is refused before its columns are built (10^8 float64 rows of one
 # knob already take 800 MB, and every part of a split study builds all of them): use fewer
@@ -148,11 +148,8 @@ def check_settings(spec: SweepSpec, names: Mapping | None = None) -> dict:
                                   f"{n['chunk']}=auto")
         chunk = c
     out["chunk"] = chunk
-    try:
-        mb = float(spec.chunk_mb)
-    except (TypeError, ValueError):
-        mb = float("nan")
-    if isinstance(spec.chunk_mb, bool) or not (math.isfinite(mb) and mb > 0):
+    mb = positive_number(spec.chunk_mb)
+    if mb is None:
         raise FpjaxInputError(f"{n['chunk_mb']}={spec.chunk_mb!r} must be a number > 0 (MiB of "
                               f"loop state per chunk with {n['chunk']}=auto): set e.g. "
                               f"{n['chunk_mb']}=128")
@@ -173,11 +170,8 @@ def check_settings(spec: SweepSpec, names: Mapping | None = None) -> dict:
         raise FpjaxInputError(f"{n['dtype']}={spec.dtype} is not supported; use "
                               f"{n['dtype']}=float64 or {n['dtype']}=float32")
     out["dtype"] = str(spec.dtype)
-    try:
-        T = float(spec.T)
-    except (TypeError, ValueError):
-        T = float("nan")
-    if isinstance(spec.T, bool) or not (math.isfinite(T) and T > 0):
+    T = positive_number(spec.T)
+    if T is None:
         raise FpjaxInputError(f"{n['T']} must be a finite number > 0, got {spec.T!r}: set e.g. "
                               f"{n['T']}=100")
     out["T"] = T
