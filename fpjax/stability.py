@@ -192,13 +192,25 @@ def perturbation(state) -> list:
     return out
 
 
-@functools.lru_cache(maxsize=512)
 def _draw(j: int, shape: tuple, dtype: str):
     """The ``j``-th leaf's standard-normal draw, computed once, outside any trace (a constant
-    of the compiled programs, not a random-number kernel in each of them)."""
+    of the compiled programs, not a random-number kernel in each of them). With JAX's
+    partitionable threefry (its default) a draw of ``n`` values is the first ``n`` of any longer
+    draw from the same key, so every leaf takes a prefix of one draw whose length is a power of
+    two, at least 2^14 (:func:`_normal_prefix`): the same values as a draw of the leaf's own
+    shape, from one or two eagerly compiled random kernels instead of one per leaf shape."""
+    n = int(np.prod(shape, dtype=np.int64))
+    if not jax.config.jax_threefry_partitionable:
+        return _normal_prefix(j, shape, dtype)
+    size = max(1 << 14, 1 << max(n - 1, 0).bit_length())
+    return _normal_prefix(j, (size,), dtype)[:n].reshape(shape)
+
+
+@functools.lru_cache(maxsize=512)
+def _normal_prefix(j: int, shape: tuple, dtype: str) -> np.ndarray:
     with jax.ensure_compile_time_eval():
         key = jax.random.fold_in(jax.random.PRNGKey(20261216), j)
-        return jax.random.normal(key, shape, jnp.dtype(dtype))
+        return np.asarray(jax.random.normal(key, shape, jnp.dtype(dtype)))
 
 
 def perturbed(state):
