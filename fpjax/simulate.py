@@ -528,18 +528,10 @@ def _advance(system, disc, k0: int, dtype):
     return fn
 
 
-def rotation_map(system, params):
-    """The free loop's map over one rotation of its ring buffers, as a matrix-free operator on
-    the flat state: ``(apply, v0, mask, K, sample)`` with ``apply(v) -> (M v, x samples)``
-    (the plant's state every ``sample`` steps of the rotation, for ω and the reach test), a
-    generic start ``v0`` and the :func:`fpjax.stability.live_mask` of the leaves the loop
-    updates. The step is the scenario's own on ``system.homogeneous(params)``, block starts
-    included; the rotation runs the ``K`` steps from ``k0`` (:func:`fpjax.stability.
-    rotation_period`). The flat state is every floating state leaf (ring buffers, predictor
-    sums, observer, integrator, held input; exogenous leaves keep their values)."""
+def _rotation(system, params, K: int, k0: int, D: int):
+    """``(template, apply, sample)`` of :func:`rotation_map`: ``apply(v) -> (M v, x samples)``
+    over the ``K`` steps from ``k0`` on the flat state, and ``advance(state, count)``."""
     dt = system.dt
-    D = int(getattr(system, "block", 0) or 0)
-    K, k0 = stab.rotation_period(int(system.capacity), D)
     disc = system.discretise(system.homogeneous(params))
     template = system.init(disc)
     dtype = params.plant.x0.dtype
@@ -564,15 +556,46 @@ def rotation_map(system, params):
         s_, xs = advance(stab.unflat_state(template, sel, v), K)
         return stab.flat_state(s_, sel), xs[::sample]
 
-    mask = stab.live_mask(template, sel, lambda st: advance(st, D or 1)[0])
+    apply.advance = advance
+    return template, apply, sample
+
+
+def rotation_map(system, params):
+    """The free loop's map over one rotation of its ring buffers, as a matrix-free operator on
+    the flat state: ``(apply, v0, mask, K, sample)`` with ``apply(v) -> (M v, x samples)``
+    (the plant's state every ``sample`` steps of the rotation, for ω and the reach test), a
+    generic start ``v0`` and the :func:`fpjax.stability.live_mask` of the leaves the loop
+    updates. The step is the scenario's own on ``system.homogeneous(params)``, block starts
+    included; the rotation runs the ``K`` steps from ``k0`` (:func:`fpjax.stability.
+    rotation_period`). The flat state is every floating state leaf (ring buffers, predictor
+    sums, observer, integrator, held input; exogenous leaves keep their values)."""
+    D = int(getattr(system, "block", 0) or 0)
+    K, k0 = stab.rotation_period(int(system.capacity), D)
+    template, apply, sample = _rotation(system, params, K, k0, D)
+    sel = stab.state_leaves(template)
+    mask = stab.live_mask(template, sel, lambda st: apply.advance(st, D or 1)[0])
     v0 = stab.flat_state(stab.perturbed(template), sel)
     return apply, v0, mask, K, sample
 
 
-def spectrum(system, params, m: int = stab.ARNOLDI_STEPS):
+def rotation_operator(system, params):
+    """:func:`rotation_map` without the live mask: ``(apply, v0, sizes, K, sample)`` with the
+    flat state's leaf lengths ``sizes`` (:func:`fpjax.stability.arnoldi` finds the mask in its
+    first rotation)."""
+    D = int(getattr(system, "block", 0) or 0)
+    K, k0 = stab.rotation_period(int(system.capacity), D)
+    template, apply, sample = _rotation(system, params, K, k0, D)
+    sel = stab.state_leaves(template)
+    leaves = jax.tree_util.tree_leaves(template)
+    sizes = tuple(int(np.prod(jnp.shape(leaves[i]), dtype=int)) for i in sel)
+    v0 = stab.flat_state(stab.perturbed(template), sel)
+    return apply, v0, sizes, K, sample
+
+
+def spectrum(system, params, m: int = stab.ARNOLDI_STEPS, pre: int = stab.PRE_ROTATIONS):
     """``(Growth, note)`` of one scenario from the spectrum of its loop's rotation map
-    (:func:`rotation_map`, :func:`fpjax.stability.arnoldi`, :func:`fpjax.stability.
-    spectral_growth`); ``m`` rotations."""
-    apply, v0, mask, K, sample = rotation_map(system, params)
-    sp = stab.arnoldi(apply, v0, mask, m)
+    (:func:`rotation_operator`, :func:`fpjax.stability.arnoldi`, :func:`fpjax.stability.
+    spectral_growth`); ``pre`` rotations, then ``m`` Arnoldi steps."""
+    apply, v0, sizes, K, sample = rotation_operator(system, params)
+    sp = stab.arnoldi(apply, v0, sizes, m, pre)
     return stab.spectral_growth(sp, K=K, dt=system.dt, sample=sample)

@@ -6,9 +6,11 @@ Two methods (:func:`fpjax.simulate.growth_method` picks one):
   :func:`fpjax.simulate.rotation_map`): the free loop's step is linear in its state but moves
   the ring buffers' write index; the map over one whole rotation of the rings
   (:func:`rotation_period`) is one fixed linear operator, whose eigenvalues are ``μ = e^{sK dt}``
-  for the loop's roots ``s``. Arnoldi with :data:`ARNOLDI_STEPS` rotations per scenario; the
-  rightmost Ritz value whose vector reaches x gives σ, ω and (from its residual) the tolerance.
-  Leaves the loop never updates are held at 0 (:func:`live_mask`).
+  for the loop's roots ``s``. Per scenario :data:`PRE_ROTATIONS` rotations from a generic
+  state (a filter: most of a delay loop's ``|μ|`` are tiny), then :data:`ARNOLDI_STEPS` steps
+  of Arnoldi; the rightmost Ritz value whose vector reaches x gives σ, ω and (from its
+  residual) the tolerance. Leaves the loop never updates (found in the first rotation:
+  :func:`leaf_moved`; :func:`live_mask` is the same test on its own) are held at 0.
 - **trajectory** (every loop; the only one for nonlinear or time-varying loops): below.
 
 Verdicts (:data:`VERDICTS`), both methods: stable if ``σ < -tol``, unstable if ``σ > tol``,
@@ -483,7 +485,8 @@ def verdict_names(codes) -> np.ndarray:
 # σ from the loop's own spectrum (LTI loops): Arnoldi on the map over one ring rotation
 # --------------------------------------------------------------------------------------------
 
-ARNOLDI_STEPS = 16  # Krylov dimension m: m rotations of the free loop per scenario
+ARNOLDI_STEPS = 12  # Krylov dimension m: m rotations of the free loop per scenario, after
+PRE_ROTATIONS = 4  # rotations before Arnoldi (the first finds the leaves never updated)
 RESOLVED_TOL = 0.01  # [1/s] an estimate whose tolerance exceeds this cannot call a root marginal
 REACH_TOL = 1e-8  # a Ritz vector whose x trajectory is below this (relative) never reaches x
 
@@ -551,41 +554,98 @@ def live_mask(template, sel, advance):
     return jnp.concatenate(parts)
 
 
-def arnoldi(apply, v0, mask, m: int = ARNOLDI_STEPS) -> Spectrum:
-    """``m`` steps of Arnoldi (classical Gram-Schmidt, applied twice) on ``v ↦ mask · A(mask · v)``
-    where ``apply(v) -> (A v, x samples)`` is the rotation map; from ``mask · v0``. A breakdown
-    (an invariant subspace) leaves the remaining basis vectors 0. Memory: ``(m + 1) · len(v0)``
-    floats for the basis (per scenario)."""
+def leaf_moved(before, after, sizes) -> jnp.ndarray:
+    """Per entry of a flat state: 1 on every leaf (``sizes``: the leaves' lengths in order)
+    where ``after`` differs anywhere from ``before``, 0 on a leaf returned bit for bit."""
+    parts, off = [], 0
+    for size in sizes:
+        seg = slice(off, off + size)
+        moved = jnp.any(before[seg] != after[seg]) if size else jnp.zeros((), bool)
+        parts.append(jnp.broadcast_to(moved.astype(before.dtype), (size,)))
+        off += size
+    return jnp.concatenate(parts)
+
+
+def _cgs2(V, w, j):
+    """Classical Gram-Schmidt applied twice: ``w`` made orthogonal to the rows of ``V`` (rows
+    beyond ``j`` are 0); returns the projections ``h`` and the new ``w``."""
+    h = V @ w
+    w = w - V.T @ h
+    h2 = V @ w
+    w = w - V.T @ h2
+    return h + h2, w
+
+
+GS_TILE = 4  # scenarios per tile of the batched Gram-Schmidt (a tile's basis stays in cache)
+
+
+@jax.custom_batching.custom_vmap
+def _orthogonalise(V, w, j):
+    return _cgs2(V, w, j)
+
+
+@_orthogonalise.def_vmap
+def _orthogonalise_batched(axis_size, in_batched, V, w, j):
+    """Under ``vmap`` (a batch of scenarios) the same arithmetic per scenario, run over tiles of
+    :data:`GS_TILE` scenarios (``lax.map``): the four passes over a tile's Krylov basis then read
+    it from cache instead of streaming the whole batch's basis from memory four times."""
+    bV, bw, bj = in_batched
+    if bj:  # a batched step index: no tiling
+        return jax.vmap(_cgs2)(*(a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+                                 for a, b in zip((V, w, j), in_batched))), (True, True)
+    V = V if bV else jnp.broadcast_to(V, (axis_size,) + V.shape)
+    w = w if bw else jnp.broadcast_to(w, (axis_size,) + w.shape)
+    out = jax.lax.map(lambda a: _cgs2(a[0], a[1], j), (V, w), batch_size=GS_TILE)
+    return out, (True, True)
+
+
+def arnoldi(apply, v0, sizes, m: int = ARNOLDI_STEPS, pre: int = PRE_ROTATIONS) -> Spectrum:
+    """``pre`` rotations of the free loop from the generic state ``v0``, then ``m`` steps of
+    Arnoldi (classical Gram-Schmidt, applied twice) on ``v ↦ mask · A(mask · v)``, where
+    ``apply(v) -> (A v, x samples)`` is the rotation map and ``sizes`` the flat state's leaves.
+
+    The first rotation also finds the leaves the loop never updates (returned bit for bit from
+    ``v0``: :func:`leaf_moved`); ``mask`` is 0 on them. The pre-rotations (each result masked
+    and normalised) start Arnoldi from ``mask · A^pre v0``: the Krylov space of ``m`` steps from
+    there lies in that of ``pre + m`` steps from ``v0``, with the fast-decaying modes (``|μ|``
+    small, most of a delay loop's spectrum) already filtered out, at the cost of rotations only.
+    All ``pre + m`` rotations run in one loop through one call of ``apply`` (one compiled copy of
+    the step). A breakdown (an invariant subspace) leaves the remaining basis vectors 0. Memory:
+    ``(m + 1) · len(v0)`` floats for the basis (per scenario)."""
     dtype = v0.dtype
     N = v0.shape[0]
-    v = v0 * mask
-    v = v / jnp.maximum(jnp.linalg.norm(v), jnp.finfo(dtype).tiny)
-    V = jnp.zeros((m + 1, N), dtype).at[0].set(v)
-    _, xs0 = apply(v)  # (shape of the samples only; traced once)
-    X = jnp.zeros((m,) + xs0.shape, dtype)
+    pre = max(int(pre), 1)
+    tiny = jnp.finfo(dtype).tiny
+    xs_shape = jax.eval_shape(apply, v0)[1]
+    V = jnp.zeros((m + 1, N), dtype)
+    X = jnp.zeros((m,) + tuple(xs_shape.shape), dtype)
     H = jnp.zeros((m + 1, m), dtype)
+    mask = jnp.ones((N,), dtype)
 
-    def body(j, c):
-        V, H, X = c
-        w, xs = apply(V[j])
+    def body(i, c):
+        V, H, X, mask, cur = c
+        rotating = i < pre
+        j = jnp.maximum(i - pre, 0)
+        vin = jnp.where(rotating, cur, jax.lax.dynamic_index_in_dim(V, j, 0, keepdims=False))
+        w, xs = apply(vin)
+        mask = jnp.where(i == 0, leaf_moved(vin, w, sizes), mask)
         w = w * mask
-        h = V @ w
-        w = w - V.T @ h
-        h2 = V @ w
-        w = w - V.T @ h2
-        h = h + h2
-        beta = jnp.linalg.norm(w)
+        h, u = jax.lax.cond(rotating, lambda: (jnp.zeros((m + 1,), dtype), w),
+                            lambda: _orthogonalise(V, w, j))
+        beta = jnp.linalg.norm(u)
         scale = jnp.maximum(jnp.max(jnp.abs(h)), beta)
-        ok = beta > 1e3 * jnp.finfo(dtype).eps * scale
-        vn = jnp.where(ok, w / jnp.where(ok, beta, 1.0), 0.0)
+        ok = rotating | (beta > 1e3 * jnp.finfo(dtype).eps * scale)
+        vn = jnp.where(ok, u / jnp.maximum(beta, tiny), 0.0)
         rows = jnp.arange(m + 1)
         col = jnp.where(rows <= j, h, 0.0).at[j + 1].set(jnp.where(ok, beta, 0.0))
+        col = jnp.where(rotating, 0.0, col)
         H = jax.lax.dynamic_update_slice(H, col[:, None], (0, j))
-        V = jax.lax.dynamic_update_slice(V, vn[None], (j + 1, 0))
-        X = jax.lax.dynamic_update_slice(X, xs[None].astype(dtype), (j,) + (0,) * xs.ndim)
-        return V, H, X
+        V = jax.lax.dynamic_update_slice(V, vn[None], (jnp.where(rotating, 0, j + 1), 0))
+        X = jax.lax.dynamic_update_slice(X, jnp.where(rotating, 0.0, xs[None].astype(dtype)),
+                                         (j,) + (0,) * xs.ndim)
+        return V, H, X, mask, vn
 
-    V, H, X = jax.lax.fori_loop(0, m, body, (V, H, X))
+    V, H, X, _, _ = jax.lax.fori_loop(0, pre + m, body, (V, H, X, mask, v0))
     return Spectrum(H, X)
 
 
