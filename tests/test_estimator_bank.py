@@ -16,7 +16,7 @@ A, B = -0.9090909090909091, 812.7272727272727
 
 def _values(**over):
     v = {"plant.a": A, "plant.b": B, "plant.da_rel": 0.0, "plant.db_rel": 0.0,
-         "disturbance.d": 0.0, "plant.h": 0.6, "controller.h": 0.4, "controller.p0": 1.0,
+         "disturbance.d": 0.0, "plant.h": 0.6, "controller.h": 0.4,
          "reference.levels": [700.0], "reference.amp": 100.0, "reference.omega": 0.3,
          "plant.delay.levels": [0.8], "plant.delay.times": [12.0],
          "estimator.h_max": H_MAX}

@@ -304,7 +304,7 @@ def test_servo_study_from_python_gives_the_cli_rows(tmp_path):
     fam = families.get("statespace").for_plant(A, [[0.0], [2121.7940775616407]], [[1.0, 0.0]])
     spec = SweepSpec(
         family=fam, scheme="lechappe", T=3.0, axes=axes,
-        values={"plant.h": 0.05, "controller.lam": 20.0, "controller.p0": 20.0,
+        values={"plant.h": 0.05, "controller.lam": 20.0,
                 "reference.levels": [0.0, 1.0], "reference.times": [0.5],
                 "reference.amp": 0.2, "reference.omega": 3.0},
         structure={"dt": 1e-3, "h_max": 0.2, "controller.r": 1},

@@ -46,7 +46,8 @@ def _small(**over):
               params={"controller.kp": {}, "controller.ki": {}},
               ranges={"plant.da_rel": (-0.3, 0.3), "plant.db_rel": (-0.3, 0.3),
                       "plant.h": (0.8, 1.2), "disturbance.d": (0.0, 10.0)},
-              T=2.0, steps=2, batch=2, log_every=0, plots=False, eval=st.EvalSpec(n=2))
+              T=2.0, steps=2, batch=2, log_every=0, plots=False, eval=st.EvalSpec(n=2),
+              carried=("controller.p0",))  # tune.yaml's p0 = 2, carried for every scheme
     kw.update(over)
     return st.TuneSpec(**kw)
 

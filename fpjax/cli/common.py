@@ -185,17 +185,43 @@ def _leaves(node, prefix: str):
             yield path
 
 
-def check_used(kind: "ConfigKind", runs: list) -> None:
-    """A setting no run reads (the finite-time predictor's gains where no run uses that
-    predictor: :meth:`fpjax.families.base.Family.unused`) is refused; one that some run of a
-    ``compare`` reads is not."""
+def check_used(kind: "ConfigKind", runs: list, carried=()) -> None:
+    """A setting no run reads (the observer pole where no run has the linear disturbance
+    predictor, the finite-time predictor's gains where no run uses that predictor:
+    :meth:`fpjax.families.base.Family.unused`) is refused; one that some run of a ``compare``
+    reads is not, nor one in ``carried`` (:func:`carried_presets`)."""
     from fpjax.families.base import unused_message
 
     found = [kind.family.unused(r["values"], kind.structure(r["cfg"]), r["scheme"])
              for r in runs]
     for name, why in (found[0] if found else {}).items():
-        if all(name in f for f in found):
+        if name not in carried and all(name in f for f in found):
             raise FpjaxInputError(unused_message(name, runs[0]["values"][name], why))
+
+
+def command_line_overrides() -> list | None:
+    """The command line's overrides of the running Hydra app (``None`` for a config composed
+    without a Hydra run: tests, notebooks)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return [str(o) for o in HydraConfig.get().overrides.task]
+    except ValueError:
+        return None
+
+
+def carried_presets(family, overrides=None, swept=()) -> tuple:
+    """The family's :attr:`~fpjax.families.base.Family.preset_knobs` whose value the config
+    files carry (a study's or tune.yaml's observer pole, meant for the observer-based schemes
+    of a multirun over controllers): those the command line does not set and no axis sweeps.
+    ``overrides``: the command line (default: the running Hydra app's; without a Hydra run
+    the provenance is unknown and every preset value counts as carried)."""
+    overrides = command_line_overrides() if overrides is None else overrides
+    if overrides is None:
+        overrides = []
+    given = {str(o).partition("=")[0].lstrip("+~") for o in overrides}
+    return tuple(k for k in getattr(family, "preset_knobs", ())
+                 if k not in given and k not in set(swept))
 
 
 def check_unknown(kind: "ConfigKind", cfg: DictConfig) -> None:

@@ -74,7 +74,7 @@ def plan_runs(cfg: DictConfig) -> list[dict]:
 
 def prepare(cfg: DictConfig):
     """Validate every run (before compiling anything) and build its params."""
-    from fpjax.cli.common import check_run, check_used
+    from fpjax.cli.common import carried_presets, check_run, check_used
 
     kind = plant_kind(cfg)
     check_run(cfg)
@@ -102,7 +102,7 @@ def prepare(cfg: DictConfig):
         kind.family.check_params(params, kind.structure(rc), run["scheme"])
         run.update(values=values, params=params, dtype=jnp.dtype(dtype).name,
                    stability=_stability_for(rc, values))
-    check_used(kind, runs)
+    check_used(kind, runs, carried_presets(kind.family))
     return kind, runs
 
 

@@ -37,7 +37,7 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from fpjax.cli.cache import use_cache_setting
-from fpjax.cli.common import fail, plant_kind, to_plain, varying_delay
+from fpjax.cli.common import carried_presets, fail, plant_kind, to_plain, varying_delay
 from fpjax.cli.paths import config_dir, sweeps_dir
 from fpjax.validate import FpjaxInputError
 
@@ -162,7 +162,7 @@ def build_spec(cfg: DictConfig):
         block=(resolved.get("sim", None) or {}).get("block", "auto"),
         dtype=str(resolved.get("dtype", "float64")), report=rep,
         name=str(sweep.get("name", "sweep")), notes=sweep.get("notes", None),
-        describe=describe)
+        describe=describe, carried=carried_presets(kind.family, _overrides(), swept=names))
     return spec, resolved
 
 

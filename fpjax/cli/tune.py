@@ -29,7 +29,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from fpjax.cli.cache import use_cache_setting
-from fpjax.cli.common import config_structure, config_values, fail, plant_kind
+from fpjax.cli.common import carried_presets, config_structure, config_values, fail, plant_kind
 from fpjax.cli.paths import config_dir
 from fpjax.validate import FpjaxInputError
 
@@ -131,7 +131,7 @@ def spec_from_cfg(cfg: DictConfig):
         eval=EvalSpec(n=g(ev, "n", 256), seed=g(ev, "seed", 1000003), dt=g(ev, "dt"),
                       T=g(ev, "T"), chunk=g(ev, "chunk", 256)),
         dtype=str(cfg.get("dtype", "float64")), name=g(t, "name", "tuned"),
-        plots=_plain(cfg.get("plots", True)))
+        plots=_plain(cfg.get("plots", True)), carried=carried_presets(kind.family))
 
 
 def _outdir() -> Path:

@@ -26,7 +26,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from fpjax import uav
-from fpjax.cli.common import (check_used, disturbance_of, dtype_of, fmt, json_num, plant_kind,
+from fpjax.cli.common import (carried_presets, check_used, disturbance_of, dtype_of, fmt, json_num, plant_kind,
                               to_plain)
 from fpjax.validate import FpjaxInputError
 
@@ -87,7 +87,7 @@ def prepare(cfg: DictConfig, log=print) -> list[dict]:
         params = UAV.make_params(values, dtype)
         UAV.family.check_params(params, UAV.structure(rc), run["scheme"])
         run.update(values=values, params=params)
-    check_used(UAV, runs)
+    check_used(UAV, runs, carried_presets(UAV.family))
     return runs
 
 

@@ -61,6 +61,8 @@ def controller_structure() -> tuple:
 
 # the finite-time disturbance predictor's gains (controller.disturbance=finite_time)
 FINITE_TIME_KNOBS = ("controller.ft.L", "controller.ft.eps", "controller.ft.lam")
+# the linear disturbance predictor's pole ([5]; controller.disturbance=sanz)
+P0_KNOB = "controller.p0"
 
 # the largest delay buffer (in steps) a loop may be built with: 2^24 float64 entries per
 # buffer row already take 128 MiB per scenario
@@ -105,6 +107,11 @@ class Family:
     # user's plant group, for configs written for it (a tuned config); None: the family has
     # several plant configs (or is the default one), the user's choice stays
     plant_config: str | None = None
+    # knobs a preset may carry for every scheme of a study (a study file or tune.yaml sets the
+    # observer pole for the observer-based schemes of a multirun over controllers): a front-end
+    # passes them as ``carried`` to :meth:`check_used` unless the user set them (on its command
+    # line) or swept them; the library refuses them like any other unused setting
+    preset_knobs: tuple = (P0_KNOB,)
 
     @property
     def schemes(self) -> tuple:
@@ -148,34 +155,53 @@ class Family:
 
     def unused(self, values: Mapping, structure: Mapping, scheme) -> dict:
         """The knobs of ``values`` set to another value than their default that the loop of
-        ``scheme`` never reads, each with the reason and the fix (the finite-time predictor's
-        gains without that predictor)."""
+        ``scheme`` never reads, each with the reason and the fix: the observer pole
+        ``controller.p0`` without the linear disturbance predictor (a scheme without one, or
+        ``controller.disturbance=finite_time``), the finite-time predictor's gains without that
+        predictor."""
         from fpjax import schemes
         from fpjax.knobs import is_default
 
         out = {}
         obs = self.disturbance_predictor(scheme, structure)
-        for name in FINITE_TIME_KNOBS:
-            if (name not in values or name not in self.table or obs == "finite_time"
-                    or is_default(self.table[name], values[name])):
+        name = schemes.get(scheme).name
+        dp = [s for s in self.schemes if schemes.get(s).uses_disturbance_predictor]
+        for knob in (P0_KNOB,) + FINITE_TIME_KNOBS:
+            if (knob not in values or knob not in self.table
+                    or is_default(self.table[knob], values[knob])):
+                continue
+            if knob == P0_KNOB:
+                if not obs:
+                    out[knob] = (f"controller {name} has no disturbance observer, so its pole "
+                                 f"is never read: choose one of {dp}")
+                elif obs == "finite_time":
+                    out[knob] = ("it is the pole of the linear disturbance predictor, unused "
+                                 "with controller.disturbance=finite_time: set "
+                                 "controller.disturbance=sanz")
+                continue
+            if obs == "finite_time":
                 continue
             if not obs:
-                dp = [s for s in self.schemes if schemes.get(s).uses_disturbance_predictor]
-                out[name] = (f"controller {schemes.get(scheme).name} has no disturbance "
+                out[knob] = (f"controller {name} has no disturbance "
                              f"predictor: choose one of {dp} with "
                              "controller.disturbance=finite_time")
             else:
-                out[name] = (f"it is a gain of the finite-time disturbance predictor, unused with "
+                out[knob] = (f"it is a gain of the finite-time disturbance predictor, unused with "
                              f"controller.disturbance={obs}: set "
                              "controller.disturbance=finite_time")
         return out
 
-    def check_used(self, values: Mapping, structure: Mapping, schemes=(), where: str = ""
-                   ) -> None:
+    def check_used(self, values: Mapping, structure: Mapping, schemes=(), where: str = "",
+                   carried=()) -> None:
         """Refuse a knob set (to another value than its default) that none of the loops of
-        ``schemes`` reads (:meth:`unused`): it would be ignored without a word."""
+        ``schemes`` reads (:meth:`unused`): it would be ignored without a word. ``carried``:
+        knobs whose value a preset carries for every scheme of a study (a front-end's config
+        files: the observer pole of a study run with several controllers, see
+        :attr:`preset_knobs`), not refused."""
         found = [self.unused(values, structure, sc) for sc in schemes]
         for name in (found[0] if found else {}):
+            if name in carried:
+                continue
             if all(name in f for f in found):
                 raise self.error(unused_message(name, values[name], found[0][name], where))
 
@@ -324,7 +350,8 @@ class WithSchemeKnobs(Family):
     def __init__(self, base: Family, scheme):
         self.base, self.scheme_obj = base, scheme
         for attr in ("name", "output_names", "config_groups", "estimators", "varying_delay",
-                     "block_lines", "shape_keys", "rule_knobs", "plant_config"):
+                     "block_lines", "shape_keys", "rule_knobs", "plant_config",
+                     "preset_knobs"):
             setattr(self, attr, getattr(base, attr))
         self.own = KnobTable(family=f"{base.name}+{scheme.name}", knobs=tuple(scheme.knobs))
         clash = [k.name for k in scheme.knobs if k.name in base.table]

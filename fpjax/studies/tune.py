@@ -150,6 +150,9 @@ class TuneSpec:
     dtype: str = "float64"
     name: str = "tuned"
     plots: bool = True
+    # knobs whose base value a front-end's preset carries for every scheme (see
+    # fpjax.families.base.Family.preset_knobs): not refused where the scheme never reads them
+    carried: tuple = ()
 
 
 def _log(msg: str) -> None:
@@ -503,7 +506,7 @@ def prepare(spec: TuneSpec, names: Mapping | None = None) -> dict:
     except KeyError as err:
         raise FpjaxInputError(str(err.args[0]) if err.args else str(err)) from None
     family.check_values(base, structure)
-    family.check_used(base, structure, [scheme])
+    family.check_used(base, structure, [scheme], carried=tuple(spec.carried or ()))
     ranges = _ranges(spec, family, structure, n)
     specs = _param_specs(spec, family, structure, base, scheme, n)
     knobs = scalar_knobs(family, structure)

@@ -54,7 +54,8 @@ MAX_SCENARIOS = 10 ** 8
 LARGE_STUDY = 10 ** 6  # from this size the plan says what it is doing (it takes a while)
 
 # Spec fields that do not change a study's rows (left out of its fingerprint).
-NON_RESULT_FIELDS = ("chunk", "chunk_mb", "devices", "report", "name", "notes", "describe")
+NON_RESULT_FIELDS = ("chunk", "chunk_mb", "devices", "report", "name", "notes", "describe",
+                     "carried")
 
 REPORT_DEFAULTS = {"enabled": True, "format": "md", "metric": "rms_e_tail", "trajectories": 64,
                    "worst": 6, "record_every": None, "overlay": None, "marks": [],
@@ -105,6 +106,9 @@ class SweepSpec:
     name: str = "sweep"
     notes: str | None = None
     describe: Mapping = dataclasses.field(default_factory=dict)
+    # knobs whose base value a front-end's preset carries for every scheme of a multirun (see
+    # fpjax.families.base.Family.preset_knobs): not refused where the scheme never reads them
+    carried: tuple = ()
 
 
 def _log(msg: str) -> None:
@@ -322,7 +326,9 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
             continue
         knob = next((k for k in vec if ax.name.startswith(k + ".")), ax.name)
         fam.table.check({knob: dsg.columns[ax.name]}, where=where)  # the values as drawn
-    fam.check_used(cols, structure, [scheme], where=f" (in {n['axes']} or the base values)")
+    swept = {sw.DERIVED.get(ax.name, (ax.name,))[0] for ax in axes}
+    fam.check_used(cols, structure, [scheme], where=f" (in {n['axes']} or the base values)",
+                   carried=tuple(k for k in spec.carried if k not in swept))
     cap = fam.capacity(structure)
     sw.check_delays(dsg, cols, dt=dt, capacity=cap)
     dtype = {"float64": jnp.float64, "float32": jnp.float32}[st["dtype"]]
