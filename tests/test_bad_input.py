@@ -137,13 +137,9 @@ def _compose(name, overrides):
 
 
 def _validate_sim(cfg):
-    if str(cfg.plant.get("kind", "scalar")) == "uav":
-        from fpjax.cli.uav import prepare
-
-        return prepare(cfg, lambda *a, **k: None)
     from fpjax.cli.sim import prepare
 
-    return prepare(cfg)
+    return prepare(cfg, lambda *a, **k: None)
 
 
 @pytest.fixture

@@ -108,3 +108,88 @@ def test_a_study_file_pole_passes_for_every_controller_of_its_multirun(monkeypat
     cfg = _compose("classics", "controller=pi", "T=2", "controller.p0=3", sweeps=True)
     with pytest.raises(FpjaxInputError, match="controller.p0=.* has no effect: controller pi"):
         plan_sweep(sweep.build_spec(cfg)[0], names=sweep.CONFIG_NAMES, log=lambda m: None)
+
+
+# -- the experiment runner: the same runs from Python and from fpjax-sim -----------------------
+DCMOTOR = {"plant.a": -0.9090909090909091, "plant.b": 812.7272727272727, "plant.da_rel": -0.2,
+           "plant.db_rel": 0.2, "disturbance.d": 5.0, "plant.h": 1.0,
+           "reference.levels": [700.0], "reference.amp": 100.0, "reference.omega": 0.3}
+
+
+def test_python_runner_and_fpjax_sim_write_the_same_results(tmp_path):
+    """fpjax-sim's config and an ExperimentSpec written by hand give the same metrics.json
+    (but the wall times) and trajectory.npz (the loop of test_cli_sim's compare, reused)."""
+    import json
+
+    import numpy as np
+
+    from fpjax.cli.sim import execute
+    from fpjax.studies.experiment import ExperimentSpec, run_experiment
+
+    cfg = _compose("sim", "T=3", "dt=0.01", "compare=[lechappe]", "record_every=5",
+                   "plots=false")
+    cli = execute(cfg, tmp_path / "cli", log=lambda *a: None)
+    spec = ExperimentSpec(family="scalar", schemes=["lechappe"], values=DCMOTOR,
+                          structure={"dt": 0.01, "h_max": 2.0}, T=3, record_every=5,
+                          plots=False, describe={"plant.name": "dcmotor",
+                                                 "reference.name": "sine"})
+    py = run_experiment(spec, tmp_path / "py", log=lambda *a: None)
+    assert [e["metrics"] for e in py] == [e["metrics"] for e in cli]
+    a, b = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("cli", "py"))
+    for r in a["runs"] + b["runs"]:
+        r.pop("wall_s")
+    assert a == b
+    assert (tmp_path / "cli" / "summary.md").read_text() == \
+        (tmp_path / "py" / "summary.md").read_text()
+    with np.load(tmp_path / "cli" / "trajectory.npz") as x, \
+            np.load(tmp_path / "py" / "trajectory.npz") as y:
+        assert set(x.files) == set(y.files)
+        for k in x.files:
+            np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+    # the same from a plain dict, without writing anything
+    again = run_experiment(dict(family="scalar", schemes="lechappe", values=DCMOTOR,
+                                structure={"dt": 0.01, "h_max": 2.0}, T=3, record_every=5),
+                           log=lambda *a: None)
+    assert again[0]["metrics"] == py[0]["metrics"]
+
+
+@pytest.mark.parametrize("settings, words", [
+    (dict(T=0), "T must be a finite number > 0"),
+    (dict(record_every=-1), "record_every=-1 must be a whole number >= 0"),
+    (dict(stability="maybe"), "stability=maybe must be true, false, auto"),
+    (dict(schemes=["lechappe", "foo"]), "foo"),
+    (dict(variants=[{"values": {}}]), "variants entries need a label"),
+    (dict(variants=[{"label": "x", "controller": {}}]), "unknown key(s) ['controller']"),
+    (dict(values={**DCMOTOR, "plant.hh": 1.0}), "plant.hh"),
+    (dict(schemes=["fsa", "lechappe"],
+          variants=[{"label": "slow", "schemes": ["lechappe"], "values": {"plant.h": 5.0}}]),
+     "[in run lechappe [slow]]"),
+    (dict(schemes="fsa", values={**DCMOTOR, "controller.p0": 3.0}),
+     "controller.p0=3 has no effect: controller fsa has no disturbance observer"),
+])
+def test_python_runner_refuses_bad_settings_before_compiling(settings, words, tmp_path):
+    from fpjax.studies.experiment import run_experiment
+
+    base = dict(family="scalar", schemes="lechappe", values=DCMOTOR, T=3, record_every=5,
+                structure={"dt": 0.01, "h_max": 2.0})
+    with pytest.raises(FpjaxInputError) as err:
+        run_experiment({**base, **settings}, tmp_path / "out", log=lambda *a: None,
+                       note=lambda *a: None)
+    assert words in str(err.value), str(err.value)
+    assert not (tmp_path / "out").exists()
+
+
+def test_variants_are_planned_as_the_family_says():
+    from fpjax.studies.experiment import plan_runs
+
+    var = [{"label": "slow", "values": {"controller.p0": 1.0}}]
+    lti = plan_runs(dict(family="scalar", schemes=["lechappe", "proposed"], values=DCMOTOR,
+                         variants=var))
+    assert [r["label"] for r in lti] == ["lechappe", "proposed [slow]"]
+    assert lti[1]["values"]["controller.p0"] == 1.0
+    uav = plan_runs(dict(family="uav", schemes=["proposed", "sanz2017"], variants=var))
+    assert [r["label"] for r in uav] == ["proposed", "proposed [slow]", "sanz2017",
+                                         "sanz2017 [slow]"]
+    notes = []
+    one = plan_runs(dict(family="uav", schemes="lechappe"), log=notes.append)
+    assert [r["scheme"] for r in one] == ["proposed"] and "runs 'proposed'" in notes[0]

@@ -214,13 +214,13 @@ def test_cli_experiment_writes_contract(tmp_path):
     from hydra import compose, initialize_config_dir
 
     from fpjax.cli.paths import config_dir
-    from fpjax.cli.uav import run_uav_experiment
+    from fpjax.cli.sim import execute
 
     with initialize_config_dir(config_dir=config_dir(), version_base=None):
         cfg = compose("sim", overrides=["experiment=paper_uav", "T=3", "variants=null"])
         bad = compose("sim", overrides=["experiment=paper_uav", "plant.h=2.5"])
         bad2 = compose("sim", overrides=["experiment=paper_uav", "compare=[proposed,du]"])
-    entries = run_uav_experiment(cfg, tmp_path, log=lambda *a, **k: None)
+    entries = execute(cfg, tmp_path, log=lambda *a, **k: None)
     assert [e["controller"] for e in entries] == ["proposed", "sanz2017"]
     meta = json.loads((tmp_path / "metrics.json").read_text())
     assert meta["output_names"] == ["x", "y", "z"]
@@ -231,16 +231,18 @@ def test_cli_experiment_writes_contract(tmp_path):
     for f in ("uav_path.png", "uav_tracking.png", "summary.md"):
         assert (tmp_path / f).exists()
     with pytest.raises(FpjaxInputError, match="h_max"):
-        run_uav_experiment(bad, tmp_path / "bad")
+        execute(bad, tmp_path / "bad")
     with pytest.raises(FpjaxInputError, match="sanz2017"):
-        run_uav_experiment(bad2, tmp_path / "bad2")
+        execute(bad2, tmp_path / "bad2")
 
 
 def test_kind_follows_swept_delay_and_rejects_unknown_knobs():
     from hydra import compose, initialize_config_dir
 
     from fpjax.cli.paths import config_dir
-    from fpjax.cli.uav import UAV
+    from fpjax.cli.common import plant_kind
+
+    UAV = plant_kind("uav")
 
     with initialize_config_dir(config_dir=config_dir(), version_base=None):
         cfg = compose("sim", overrides=["plant=uav", "controller=proposed", "dt=0.01"])

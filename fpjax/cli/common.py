@@ -443,26 +443,3 @@ def plant_kind(cfg_or_name) -> ConfigKind:
     if fam not in _KINDS:
         _KINDS[fam] = ConfigKind(fam)
     return _KINDS[fam]
-
-
-def json_num(v):
-    """A metric as metrics.json holds it: a number (None where not finite) for one value, a
-    list for several; flags as booleans."""
-    v = np.asarray(v)
-    if v.dtype == bool:
-        return bool(v) if v.ndim == 0 else v.tolist()
-    out = [None if not math.isfinite(float(x)) else float(x) for x in v.ravel()]
-    return out[0] if len(out) == 1 else out
-
-
-def fmt(v):
-    """A metric as the CLIs print it (4 significant digits; lists in brackets; None as -)."""
-    if v is None:
-        return "-"
-    if isinstance(v, str):
-        return v
-    if isinstance(v, bool):
-        return str(v)
-    if isinstance(v, list):
-        return "[" + ",".join(fmt(x) for x in v) + "]"
-    return f"{v:.4g}"

@@ -112,6 +112,15 @@ class Family:
     # passes them as ``carried`` to :meth:`check_used` unless the user set them (on its command
     # line) or swept them; the library refuses them like any other unused setting
     preset_knobs: tuple = (P0_KNOB,)
+    # what an experiment of this family runs and writes (fpjax.studies.experiment):
+    # "replace": a variant without schemes targets the observer-based schemes and replaces
+    # their base run; "extend": it targets every compared scheme, after its base run
+    experiment_variants: str = "replace"
+    # the scheme an experiment runs where the one it names does not run on this family (None:
+    # refused)
+    default_scheme: str | None = None
+    # the writer of its experiments' outputs (fpjax.studies.experiment.WRITERS)
+    experiment_writer: str = "tracking"
 
     @property
     def schemes(self) -> tuple:
@@ -351,7 +360,8 @@ class WithSchemeKnobs(Family):
         self.base, self.scheme_obj = base, scheme
         for attr in ("name", "output_names", "config_groups", "estimators", "varying_delay",
                      "block_lines", "shape_keys", "rule_knobs", "plant_config",
-                     "preset_knobs"):
+                     "preset_knobs", "experiment_variants", "default_scheme",
+                     "experiment_writer"):
             setattr(self, attr, getattr(base, attr))
         self.own = KnobTable(family=f"{base.name}+{scheme.name}", knobs=tuple(scheme.knobs))
         clash = [k.name for k in scheme.knobs if k.name in base.table]

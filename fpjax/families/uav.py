@@ -87,6 +87,11 @@ class UAVFamily(Family):
     output_names = uav.OUTPUT_NAMES
     config_groups = ("plant", "sim")
     plant_config = "uav"
+    # fpjax-sim: variants run beside each compared scheme's base run; a scalar-plant controller
+    # named with plant=uav runs the proposed one; per-axis metrics and the Fig. 6 figures
+    experiment_variants = "extend"
+    default_scheme = "proposed"
+    experiment_writer = "vehicle"
     # its loops take block-mode delay lines (system(..., block=D)), equal to the per-step lines
     # to round-off but not bit for bit (the window sums restart instead of re-syncing), so the
     # studies keep per-step lines for the UAV and reproduce the same rows as ever
