@@ -8,8 +8,18 @@ plain values into a loop and its params (:class:`~fpjax.families.base.Family`). 
 - ``statespace`` (:mod:`fpjax.families.statespace`): LTI plants of any (n, m), from matrices
   or a python-control ``StateSpace`` (its table is built per plant: ``for_plant(A, B, C)``).
 
-Adding a family is one module that defines a :class:`Family` subclass and calls
-:func:`register` (or an entry in :data:`BUILTIN`, imported lazily)::
+Where a family lives: its module here holds its knob table (``TABLE``, each setting declared
+once), the mapping of one scenario's values to the loop's params (``make_params``, jnp only),
+the checks on those values, and the :class:`Family` subclass whose ``system`` builds the loop;
+the loop itself (structure and arithmetic, no settings) is in :mod:`fpjax.loops`
+(:mod:`fpjax.loops.lti` for the scalar and state-space families, :mod:`fpjax.loops.uav`).
+The family also says what the front-ends may do with it (``output_names``, ``estimators``,
+``varying_delay``, ``block_lines``, and for ``fpjax-sim``'s runner ``experiment_variants``,
+``default_scheme``, ``experiment_writer``: :mod:`fpjax.studies.experiment`).
+
+Adding a family is one module that defines a :class:`Family` subclass (its table,
+``make_params``, ``system``, the checks) and calls :func:`register` (or an entry in
+:data:`BUILTIN`, imported lazily); a new kind of loop goes in :mod:`fpjax.loops`::
 
     from fpjax import families
     fam = families.get("scalar")

@@ -1,9 +1,9 @@
 """The scalar family: first-order LTI plants ``x' = (a+Δa) x + (b+Δb) u(t-h) + d`` (the DC
 motor of Table II, seed §IV-A, and its kin), with every scheme of the registry
-(:mod:`fpjax.schemes`) that names it.
+(:mod:`fpjax.schemes`) that names it; its loop is the LTI one, :mod:`fpjax.loops.lti`.
 
 :data:`TABLE` declares every setting once (name = config key = sweep-axis name, default, type,
-range, unit, label, where it lands in :class:`fpjax.closed_loop.Params`). :func:`make_params`
+range, unit, label, where it lands in :class:`fpjax.loops.lti.Params`). :func:`make_params`
 maps one completed scenario to Params with jnp operations only, so a sweep builds a whole batch
 with ``jax.vmap(make_params)(columns)``: every numeric knob is a leaf, no value is baked into the
 program. ``controller.kp`` / ``controller.ki`` absent: the double-pole rule with
@@ -16,7 +16,7 @@ from typing import Mapping
 import jax.numpy as jnp
 import numpy as np
 
-from fpjax.closed_loop import DelayProfile, Params
+from fpjax.loops.lti import DelayProfile, Params, closed_loop
 from fpjax.controller import PIParams
 from fpjax.estimator import DEFAULT_CANDIDATES, DEFAULTS as EST_DEFAULTS, KINDS as EST_KINDS, \
     SIZED as EST_SIZED, EstimatorParams, check_bank
@@ -197,8 +197,6 @@ class ScalarFamily(Family):
         return make_params(values, dtype)
 
     def system(self, scheme: str, structure: Mapping, block: int = 0):
-        from fpjax.closed_loop import closed_loop
-
         s = self.structure(structure)
         return closed_loop(scheme, n=1, m=1, dt=s["dt"], capacity=self.capacity(s),
                            r=s["controller.r"], gain_rule=s["controller.gain_rule"],

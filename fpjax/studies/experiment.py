@@ -24,11 +24,12 @@ here (:func:`register_writer`). Example::
 
     from fpjax.studies.experiment import ExperimentSpec, run_experiment
     spec = ExperimentSpec(
-        family="scalar", schemes=["lechappe", "proposed"], T=20.0, record_every=10,
+        family="scalar", schemes=["proposed"], T=20.0, record_every=10,
         values={"plant.a": -0.909, "plant.b": 812.7, "plant.h": 1.0, "plant.db_rel": 0.2,
                 "disturbance.d": 5.0, "reference.levels": [700.0], "reference.amp": 100.0,
                 "reference.omega": 0.3, "controller.p0": 1.0},
-        structure={"dt": 0.01, "h_max": 2.0, "controller.r": 1})
+        structure={"dt": 0.01, "h_max": 2.0, "controller.r": 1},
+        variants=[{"label": "p0=2", "values": {"controller.p0": 2.0}}])
     entries = run_experiment(spec, "out/sim")      # or run_experiment({...the fields...})
 
 Errors speak in the spec's field names and the knob names; a front-end passes ``names`` to
