@@ -167,15 +167,26 @@ def test_python_runner_and_fpjax_sim_write_the_same_results(tmp_path):
     (dict(schemes="fsa", values={**DCMOTOR, "controller.p0": 3.0}),
      "controller.p0=3 has no effect: controller fsa has no disturbance observer"),
 ])
-def test_python_runner_refuses_bad_settings_before_compiling(settings, words, tmp_path):
+def test_python_runner_refuses_bad_settings_before_compiling(settings, words, tmp_path,
+                                                            caplog):
+    import logging
+
+    import jax
+
     from fpjax.studies.experiment import run_experiment
 
     base = dict(family="scalar", schemes="lechappe", values=DCMOTOR, T=3, record_every=5,
                 structure={"dt": 0.01, "h_max": 2.0})
-    with pytest.raises(FpjaxInputError) as err:
-        run_experiment({**base, **settings}, tmp_path / "out", log=lambda *a: None,
-                       note=lambda *a: None)
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level(logging.WARNING, logger="jax"):
+            with pytest.raises(FpjaxInputError) as err:
+                run_experiment({**base, **settings}, tmp_path / "out", log=lambda *a: None,
+                               note=lambda *a: None)
+    finally:
+        jax.config.update("jax_log_compiles", False)
     assert words in str(err.value), str(err.value)
+    assert not any("Compiling" in r.getMessage() for r in caplog.records), "compiled first"
     assert not (tmp_path / "out").exists()
 
 
@@ -193,3 +204,31 @@ def test_variants_are_planned_as_the_family_says():
     notes = []
     one = plan_runs(dict(family="uav", schemes="lechappe"), log=notes.append)
     assert [r["scheme"] for r in one] == ["proposed"] and "runs 'proposed'" in notes[0]
+
+
+def test_fpjax_sim_and_fpjax_tune_refuse_a_pole_set_on_their_command_line(monkeypatch):
+    """controller=fsa controller.p0=3 is refused before compiling; the same pole carried by a
+    config file (tune.yaml's p0 = 2 for every scheme) is not."""
+    from fpjax.cli import common, sim
+    from fpjax.studies import experiment, tune
+
+    cfg = _compose("sim", "controller=fsa", "controller.p0=3", "T=3", "dt=0.01")
+    spec = sim.spec_from_cfg(cfg, overrides=["controller=fsa", "controller.p0=3"])
+    with pytest.raises(FpjaxInputError, match="controller.p0=3 has no effect: controller fsa"):
+        experiment.prepare(spec, sim.CONFIG_NAMES, log=lambda m: None)
+    spec = sim.spec_from_cfg(cfg, overrides=["controller=fsa"])  # a file's value: carried
+    experiment.prepare(spec, sim.CONFIG_NAMES, log=lambda m: None)
+    # a compare where one scheme reads the pole: not refused
+    cmp = _compose("sim", "compare=[fsa,du]", "controller.p0=3", "T=3", "dt=0.01")
+    experiment.prepare(sim.spec_from_cfg(cmp, overrides=["controller.p0=3"]), sim.CONFIG_NAMES,
+                       log=lambda m: None)
+
+    from fpjax.cli.tune import NAMES, spec_from_cfg
+
+    over = ["controller=pi", "T=2", "tune.steps=2", "tune.batch=2", "eval.n=2", "plots=false"]
+    monkeypatch.setattr(common, "command_line_overrides", lambda: over)
+    tune.prepare(spec_from_cfg(_compose("tune", *over)), NAMES)  # tune.yaml's p0 = 2
+    over = over + ["controller.p0=3"]
+    monkeypatch.setattr(common, "command_line_overrides", lambda: over)
+    with pytest.raises(FpjaxInputError, match="controller.p0=3 has no effect: controller pi"):
+        tune.prepare(spec_from_cfg(_compose("tune", *over)), NAMES)

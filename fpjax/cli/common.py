@@ -13,7 +13,6 @@ import sys
 from typing import Any
 
 import jax.numpy as jnp
-import numpy as np
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from fpjax.observer import DISTURBANCE_METHODS, GAIN_RULES

@@ -66,7 +66,7 @@ from jax import lax
 from fpjax.loops.lti import ClosedLoop, freeze_state
 from fpjax.delay import delay_line, split_delay
 from fpjax.nonlinear import NLPlantParams, rk4_plant
-from fpjax.observer import LEVANT_LAMBDA, ObserverParams, make_observer
+from fpjax.observer import ObserverParams, make_observer
 
 G = 9.81
 MIX_GAINS = (1.11, 5.16, 5.16, 2.34)

@@ -240,8 +240,6 @@ def prepare(spec, names: Mapping | None = None, log=_note):
     (completed), ``values`` (completed), ``params``, ``dtype`` and ``stability``."""
     import jax.numpy as jnp
 
-    from fpjax import schemes as registry
-
     spec = as_spec(spec)
     n = {**NAMES, **(names or {})}
     st = check_settings(spec, n)
