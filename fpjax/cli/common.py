@@ -184,20 +184,6 @@ def _leaves(node, prefix: str):
             yield path
 
 
-def check_used(kind: "ConfigKind", runs: list, carried=()) -> None:
-    """A setting no run reads (the observer pole where no run has the linear disturbance
-    predictor, the finite-time predictor's gains where no run uses that predictor:
-    :meth:`fpjax.families.base.Family.unused`) is refused; one that some run of a ``compare``
-    reads is not, nor one in ``carried`` (:func:`carried_presets`)."""
-    from fpjax.families.base import unused_message
-
-    found = [kind.family.unused(r["values"], kind.structure(r["cfg"]), r["scheme"])
-             for r in runs]
-    for name, why in (found[0] if found else {}).items():
-        if name not in carried and all(name in f for f in found):
-            raise FpjaxInputError(unused_message(name, runs[0]["values"][name], why))
-
-
 def command_line_overrides() -> list | None:
     """The command line's overrides of the running Hydra app (``None`` for a config composed
     without a Hydra run: tests, notebooks)."""

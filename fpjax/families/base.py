@@ -85,6 +85,14 @@ def unused_message(name: str, value, why: str, where: str = "") -> str:
     return f"{name}={show(value)}{where} has no effect: {why}, or leave {name} unset"
 
 
+def refuse_unused(found, values: Mapping, carried=(), where: str = "") -> None:
+    """Refuse the first knob that every entry of ``found`` (:meth:`Family.unused` of each run
+    or scheme) lists, unless ``carried``; ``values``: the values of the first."""
+    for name in (found[0] if found else {}):
+        if name not in carried and all(name in f for f in found):
+            raise FpjaxInputError(unused_message(name, values[name], found[0][name], where))
+
+
 def _list(v) -> str:
     return "[" + ",".join(f"{float(x):g}" for x in np.ravel(v)) + "]"
 
@@ -207,12 +215,8 @@ class Family:
         knobs whose value a preset carries for every scheme of a study (a front-end's config
         files: the observer pole of a study run with several controllers, see
         :attr:`preset_knobs`), not refused."""
-        found = [self.unused(values, structure, sc) for sc in schemes]
-        for name in (found[0] if found else {}):
-            if name in carried:
-                continue
-            if all(name in f for f in found):
-                raise self.error(unused_message(name, values[name], found[0][name], where))
+        refuse_unused([self.unused(values, structure, sc) for sc in schemes], values,
+                      carried, where)
 
     # -- errors --------------------------------------------------------------------------
     @staticmethod

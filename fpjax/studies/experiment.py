@@ -278,12 +278,10 @@ def prepare(spec, names: Mapping | None = None, log=_note):
 def _check_used(runs, carried) -> None:
     """A setting no run reads is refused (:meth:`fpjax.families.base.Family.unused`); one some
     run of a comparison reads is not, nor one in ``carried``."""
-    from fpjax.families.base import unused_message
+    from fpjax.families.base import refuse_unused
 
-    found = [r["family"].unused(r["values"], r["structure"], r["scheme"]) for r in runs]
-    for name, why in (found[0] if found else {}).items():
-        if name not in carried and all(name in f for f in found):
-            raise FpjaxInputError(unused_message(name, runs[0]["values"][name], why))
+    refuse_unused([r["family"].unused(r["values"], r["structure"], r["scheme"]) for r in runs],
+                  runs[0]["values"] if runs else {}, carried)
 
 
 def _stability_for(st, structure, values, n, log):
