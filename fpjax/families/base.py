@@ -20,6 +20,12 @@ in their ``families``; a family asks the scheme object for what it needs (its di
 predictor, its own knobs), never its name. ``for_scheme(scheme)`` is the family with the
 scheme's own knobs (``controller.*``) added to its table and built into ``Params.scheme``.
 
+It also says what a front-end may do with it (class attributes: ``output_names``,
+``estimators``, ``varying_delay``, ``block_lines``, ``preset_knobs``, and for the experiment
+runner :mod:`fpjax.studies.experiment` ``experiment_variants``, ``default_scheme``,
+``experiment_writer``), so no front-end tests a family's name. The loop ``system`` builds lives
+in :mod:`fpjax.loops`.
+
 A family is registered by name in :mod:`fpjax.families`; the CLIs only look it up.
 """
 from __future__ import annotations
