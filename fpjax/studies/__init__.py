@@ -11,7 +11,12 @@
   (:mod:`fpjax.studies.tune`): gradient-based tuning through the delayed closed loop, with the
   held-out evaluation, the tuned values' config and the figures of ``fpjax-tune``.
 
-``fpjax-sweep`` and ``fpjax-tune`` compose their config, build a spec from it and call these:
+- :class:`~fpjax.studies.experiment.ExperimentSpec` / :func:`~fpjax.studies.experiment.run_experiment`
+  (:mod:`fpjax.studies.experiment`): a few runs side by side (schemes × variants), with the
+  ``metrics.json``, ``trajectory.npz``, ``summary.md`` and figures of ``fpjax-sim``.
+
+``fpjax-sim``, ``fpjax-sweep`` and ``fpjax-tune`` compose their config, build a spec from it and
+call these:
 a study run either way gives the same rows, under the same fingerprint. Names are resolved on
 first use (importing :mod:`fpjax.studies` imports no study module).
 """
@@ -20,7 +25,8 @@ from __future__ import annotations
 from fpjax.lazy import exports
 
 _EXPORTS = {"SweepSpec": "sweep", "plan_sweep": "sweep", "run_sweep": "sweep", "load": "sweep",
-            "MAX_SCENARIOS": "sweep"}
+            "MAX_SCENARIOS": "sweep", "ExperimentSpec": "experiment",
+            "run_experiment": "experiment"}
 __all__ = sorted(_EXPORTS)
 
 __getattr__, __dir__ = exports(__name__, _EXPORTS)
