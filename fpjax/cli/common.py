@@ -13,7 +13,6 @@ import sys
 from typing import Any
 
 import jax.numpy as jnp
-import numpy as np
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from fpjax.observer import DISTURBANCE_METHODS, GAIN_RULES
@@ -185,17 +184,29 @@ def _leaves(node, prefix: str):
             yield path
 
 
-def check_used(kind: "ConfigKind", runs: list) -> None:
-    """A setting no run reads (the finite-time predictor's gains where no run uses that
-    predictor: :meth:`fpjax.families.base.Family.unused`) is refused; one that some run of a
-    ``compare`` reads is not."""
-    from fpjax.families.base import unused_message
+def command_line_overrides() -> list | None:
+    """The command line's overrides of the running Hydra app (``None`` for a config composed
+    without a Hydra run: tests, notebooks)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
 
-    found = [kind.family.unused(r["values"], kind.structure(r["cfg"]), r["scheme"])
-             for r in runs]
-    for name, why in (found[0] if found else {}).items():
-        if all(name in f for f in found):
-            raise FpjaxInputError(unused_message(name, runs[0]["values"][name], why))
+        return [str(o) for o in HydraConfig.get().overrides.task]
+    except ValueError:
+        return None
+
+
+def carried_presets(family, overrides=None, swept=()) -> tuple:
+    """The family's :attr:`~fpjax.families.base.Family.preset_knobs` whose value the config
+    files carry (a study's or tune.yaml's observer pole, meant for the observer-based schemes
+    of a multirun over controllers): those the command line does not set and no axis sweeps.
+    ``overrides``: the command line (default: the running Hydra app's; without a Hydra run
+    the provenance is unknown and every preset value counts as carried)."""
+    overrides = command_line_overrides() if overrides is None else overrides
+    if overrides is None:
+        overrides = []
+    given = {str(o).partition("=")[0].lstrip("+~") for o in overrides}
+    return tuple(k for k in getattr(family, "preset_knobs", ())
+                 if k not in given and k not in set(swept))
 
 
 def check_unknown(kind: "ConfigKind", cfg: DictConfig) -> None:
@@ -417,26 +428,3 @@ def plant_kind(cfg_or_name) -> ConfigKind:
     if fam not in _KINDS:
         _KINDS[fam] = ConfigKind(fam)
     return _KINDS[fam]
-
-
-def json_num(v):
-    """A metric as metrics.json holds it: a number (None where not finite) for one value, a
-    list for several; flags as booleans."""
-    v = np.asarray(v)
-    if v.dtype == bool:
-        return bool(v) if v.ndim == 0 else v.tolist()
-    out = [None if not math.isfinite(float(x)) else float(x) for x in v.ravel()]
-    return out[0] if len(out) == 1 else out
-
-
-def fmt(v):
-    """A metric as the CLIs print it (4 significant digits; lists in brackets; None as -)."""
-    if v is None:
-        return "-"
-    if isinstance(v, str):
-        return v
-    if isinstance(v, bool):
-        return str(v)
-    if isinstance(v, list):
-        return "[" + ",".join(fmt(x) for x in v) + "]"
-    return f"{v:.4g}"
