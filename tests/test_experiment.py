@@ -89,6 +89,12 @@ def test_cli_carries_the_config_files_pole_not_the_command_lines():
     assert carried_presets(fam, ["controller=pi", "controller.p0=3"]) == ()
     assert carried_presets(fam, ["controller=pi", "++controller.p0=3"]) == ()
     assert carried_presets(fam, ["controller=pi"], swept=["controller.p0"]) == ()
+    # one job of `-m controller=pi,du,proposed controller.p0=1`: the pole is for the whole run
+    assert carried_presets(fam, ["controller=pi", "controller.p0=1"],
+                           multirun=True) == ("controller.p0",)
+    assert carried_presets(fam, ["controller=pi", "controller.p0=1"], swept=["controller.p0"],
+                           multirun=True) == ()
+    assert carried_presets(fam, ["controller.p0=1"], multirun=True) == ()
 
 
 def test_a_study_file_pole_passes_for_every_controller_of_its_multirun(monkeypatch):

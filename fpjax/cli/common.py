@@ -195,16 +195,31 @@ def command_line_overrides() -> list | None:
         return None
 
 
-def carried_presets(family, overrides=None, swept=()) -> tuple:
-    """The family's :attr:`~fpjax.families.base.Family.preset_knobs` whose value the config
-    files carry (a study's or tune.yaml's observer pole, meant for the observer-based schemes
-    of a multirun over controllers): those the command line does not set and no axis sweeps.
-    ``overrides``: the command line (default: the running Hydra app's; without a Hydra run
-    the provenance is unknown and every preset value counts as carried)."""
+def _multirun_job() -> bool:
+    """Whether the running Hydra app is one job of a multirun (``-m``)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        return HydraConfig.get().mode == RunMode.MULTIRUN
+    except ValueError:
+        return False
+
+
+def carried_presets(family, overrides=None, swept=(), multirun=None) -> tuple:
+    """The family's :attr:`~fpjax.families.base.Family.preset_knobs` whose value applies to a
+    whole study rather than to this scheme (a study's or tune.yaml's observer pole, meant for
+    the observer-based schemes of a multirun over controllers): those the command line does
+    not set, and, in one job of a multirun that chooses the controller on the command line
+    (``-m controller=pi,du,proposed controller.p0=1``), those it sets for every job; never one
+    an axis sweeps. ``overrides``: the command line (default: the running Hydra app's; without
+    a Hydra run the provenance is unknown and every preset value counts as carried)."""
     overrides = command_line_overrides() if overrides is None else overrides
     if overrides is None:
         overrides = []
-    given = {str(o).partition("=")[0].lstrip("+~") for o in overrides}
+    keys = {str(o).partition("=")[0].lstrip("+~") for o in overrides}
+    multirun = _multirun_job() if multirun is None else multirun
+    given = set() if (multirun and "controller" in keys) else keys
     return tuple(k for k in getattr(family, "preset_knobs", ())
                  if k not in given and k not in set(swept))
 
