@@ -91,7 +91,8 @@ EXOGENOUS = {"gradient": False, "supertwisting": True, "timestamp": True, "bank"
 USES = {"gradient": ("gamma", "eps", "l", "lz", "h_min", "h_max"),
         "supertwisting": ("k1", "k2", "reg", "h_min", "h_max"),
         "timestamp": ("lag", "quantum", "h_min", "h_max"),
-        "bank": ("lam", "mu", "hyst", "floor", "ridge", "info_min", "h_min", "h_max")}
+        "bank": ("lam", "mu", "hyst", "floor", "ridge", "info_min", "fit_tol", "h_min",
+                 "h_max")}
 # kinds whose size is structural (``candidates``: models in the bank), and the smallest size
 SIZED = {"bank": 3}
 DEFAULT_CANDIDATES = 101
@@ -117,11 +118,12 @@ class EstimatorParams(NamedTuple):
     floor: jnp.ndarray  # bank: error floor, a share of the window's mean |Δx|²
     ridge: jnp.ndarray  # bank: regularisation toward the previous estimate (share of diag R)
     info_min: jnp.ndarray  # bank: excitation threshold on the normalised information, [0, 1)
+    fit_tol: jnp.ndarray  # bank: the chosen model is fitted while within this share of the best
 
 
 DEFAULTS = dict(gamma=5.0, eps=1.0, l=20.0, lz=25.0, k1=3.0, k2=10.0, reg=1e-3, lag=0.05,
-                quantum=0.01, h_min=0.0, h_max=2.0, lam=0.9999, mu=0.99, hyst=0.2,
-                floor=1e-8, ridge=1e-10, info_min=1e-6)
+                quantum=0.01, h_min=0.0, h_max=2.0, lam=0.9999, mu=0.99, hyst=0.8,
+                floor=1e-8, ridge=1e-10, info_min=1e-6, fit_tol=0.9)
 
 
 class GradState(NamedTuple):
@@ -149,7 +151,7 @@ class BankState(NamedTuple):
     R: jnp.ndarray  # (p, p) information of the parameters (forgotten at lam)
     r: jnp.ndarray  # (p, n) Σ lam^i φ xᵀ
     theta: jnp.ndarray  # (p, n) parameter estimate [Φ; ΓB; Γd] shared by every model
-    J: jnp.ndarray  # (M,) window of log squared a-priori prediction errors
+    W: jnp.ndarray  # (M,) window of the squared a-priori prediction errors (mean, forgotten at mu)
     S: jnp.ndarray  # () windowed mean |x_k - x_{k-1}|² (the error floor's scale)
     j: jnp.ndarray  # () index of the chosen model (carried as a float)
     h: jnp.ndarray  # () the estimate
@@ -411,7 +413,12 @@ def _bank(n: int, m: int, dt: float, capacity: int, M: int, project) -> Estimato
         dx = x - s.x_prev
         Sx = ep.mu * s.S + (1.0 - ep.mu) * jnp.sum(dx * dx)
         e2 = jnp.sum(e * e, axis=1) + ep.floor * Sx + 1e-300  # floored squared errors
-        J = ep.mu * s.J + (1.0 - ep.mu) * jnp.log(e2)  # log of the window's geometric mean
+        # the window's mean squared error (an arithmetic mean: the large errors of a mis-timed
+        # transient decide, not the quiet samples where every model is nearly right), started
+        # from the first step's mean over the models, the same for all (a prior worth one
+        # window: the first few samples alone do not decide)
+        W = ep.mu * jnp.where(k <= 1, jnp.mean(e2), s.W) + (1.0 - ep.mu) * e2
+        J = jnp.log(W)
         # the choice: smallest windowed error, with hysteresis, only when excited
         cur = s.j.astype(jnp.int32)
         best = jnp.argmin(J)
@@ -419,7 +426,7 @@ def _bank(n: int, m: int, dt: float, capacity: int, M: int, project) -> Estimato
         switch = excited & (J[best] < jnp.log1p(-ep.hyst) + J[cur])
         jn = jnp.where(switch, best, cur)
         # refinement: the vertex of the parabola through the chosen model's and its
-        # neighbours' geometric-mean errors (relative to the chosen one's)
+        # neighbours' windowed errors (relative to the chosen one's)
         jm, jp = jnp.maximum(jn - 1, 0), jnp.minimum(jn + 1, M - 1)
         Jm = jnp.exp(jnp.minimum(J[jm] - J[jn], 60.0))
         Jp = jnp.exp(jnp.minimum(J[jp] - J[jn], 60.0))
@@ -439,13 +446,8 @@ def _bank(n: int, m: int, dt: float, capacity: int, M: int, project) -> Estimato
         # and in this step's error (so that the samples between a change of the delay and its
         # detection stay out)
         ph = phi[jn]
-        fit = (e2[jn] <= (1.0 + ep.hyst) * jnp.min(e2)) & (J[jn] <= jnp.log1p(ep.hyst) + J[best])
-        R = ep.lam * s.R + ph[:, None] * ph[None, :]
-        r = ep.lam * s.r + ph[:, None] * x[None, :]
-        D = jnp.diagonal(R)
-        w = ep.ridge * D + 1e-300
-        theta, _ = _chol_solve(R + w[:, None] * eye, r + w[:, None] * s.theta)
-        R, r, theta = (jnp.where(fit, a, b) for a, b in ((R, s.R), (r, s.r), (theta, s.theta)))
+        fit = ((e2[jn] <= (1.0 + ep.fit_tol) * jnp.min(e2))
+               & (J[jn] <= jnp.log1p(ep.fit_tol) + J[best]))
         # excitation: the information of the chosen model's regressor over the memory of lam
         # (every step), its determinant normalised by its diagonal, a regressor that has
         # stayed (nearly) zero counting as unexcited (its diagonal floored at 1e-12 of the
@@ -454,8 +456,18 @@ def _bank(n: int, m: int, dt: float, capacity: int, M: int, project) -> Estimato
         De = jnp.diagonal(Re)
         _, piv = _chol_solve(Re + (ep.ridge * De + 1e-300)[:, None] * eye, jnp.zeros((p, 1)))
         info = jnp.prod(piv / (De * (1.0 + ep.ridge) + 1e-12 * jnp.max(De) + 1e-300))
+        # ... and only with excitation (this step's information included): before the first
+        # command has reached the chosen model, or while its regressor stays in a subspace, a
+        # fit would explain the plant's response by the pole and the offset alone
+        fit = fit & (info >= ep.info_min)
+        R = ep.lam * s.R + ph[:, None] * ph[None, :]
+        r = ep.lam * s.r + ph[:, None] * x[None, :]
+        D = jnp.diagonal(R)
+        w = ep.ridge * D + 1e-300
+        theta, _ = _chol_solve(R + w[:, None] * eye, r + w[:, None] * s.theta)
+        R, r, theta = (jnp.where(fit, a, b) for a, b in ((R, s.R), (r, s.r), (theta, s.theta)))
         live = k > 0  # no interval has elapsed at k = 0
-        new = BankState(buf, x, R, r, theta, J, Sx, jn.astype(s.j.dtype), h, info, Re)
+        new = BankState(buf, x, R, r, theta, W, Sx, jn.astype(s.j.dtype), h, info, Re)
         keep = lambda a, b: jnp.where(live, b, a)  # noqa: E731
         out = BankState(buf, *(keep(a, b) for a, b in zip(s[1:], new[1:])))
         return out, out.h

@@ -40,8 +40,8 @@ variants:
     estimator: {name: gradient, gamma: 5.0, eps: 1.0, l: 20.0, lz: 25.0, h_min: 0.0, h_max: 2.0}
   - label: bank
     schemes: [lechappe, du, proposed]
-    estimator: {name: bank, candidates: 101, lam: 0.9999, mu: 0.99, hyst: 0.2, floor: 1.0e-8,
-                ridge: 1.0e-10, info_min: 1.0e-6, h_min: 0.0, h_max: 2.0}
+    estimator: {name: bank, candidates: 101, lam: 0.9999, mu: 0.99, hyst: 0.8, floor: 1.0e-8,
+                ridge: 1.0e-10, info_min: 1.0e-6, fit_tol: 0.9, h_min: 0.0, h_max: 2.0}
 notes: |
   rms_hhat_tail(_rec): RMS of ĥ - h over the last third; settle_h_after_steps: time after each
   switching time (0, 30, 60 s) until |ĥ - h| stays within 2 % of h (null: never). The model

@@ -37,7 +37,7 @@ _EST_LABELS = {"gamma": "gradient adaptation rate", "eps": "gradient normalisati
                "mu": "bank: error-window forgetting factor", "hyst": "bank: hysteresis",
                "floor": "bank: error floor (share of mean |Δx|²)",
                "ridge": "bank: regularisation toward the last estimate",
-               "info_min": "bank: excitation threshold"}
+               "info_min": "bank: excitation threshold", "fit_tol": "bank: fit tolerance"}
 _EST_UNITS = {"gamma": "1/s", "l": "1/s", "lz": "1/s²", "lag": "s", "quantum": "s",
               "h_min": "s", "h_max": "s"}
 
