@@ -46,26 +46,37 @@ the choices we made (and tested, ``tests/test_delay_estimation.py``). Kinds (``k
   squares with forgetting ``lam`` per step on the chosen model's regressor (information
   form ``R = lam R + φφᵀ``, ``r = lam r + φ xᵀ``, solved each step with a regularisation
   ``ridge · diag R`` toward the previous Θ, so that unexcited directions hold), and only in
-  steps where the chosen model is the best one up to the hysteresis both in this step's
+  steps where (a) the chosen model is the best one up to ``fit_tol`` both in this step's
   error and in the window (the samples between a change of the delay and its detection stay
-  out of Θ). Every model's a-priori error ``e_j = x_k - Θᵀ φ_j,k`` enters a window
-  ``J_j = mu J_j + (1 - mu) |e_j|²``; with the floor ``floor · S`` (S the window's mean
-  ``|x_k - x_{k-1}|²``) added, the chosen model changes to the best one when that is below
-  ``(1 - hyst)`` times the chosen one's, and ĥ is the vertex of the parabola through the
-  chosen model's and its neighbours' errors (at most one grid step off the chosen
-  candidate; no refinement at the grid's ends). The excitation measure is the determinant
-  of the unit-diagonal normalisation of R (the product of its eigenvalues, in [0, 1]: 0 when
-  the regressor has stayed in a subspace, e.g. a constant input, within the memory of
-  ``lam``); below ``info_min`` ĥ holds (:attr:`Estimator.excited`, the metric
-  ``unexcited_tail``). Assumptions: the delay lies in ``[h_min, h_max]``; the plant's
+  out of Θ) and (b) its regressor is excited (below). Every model's a-priori error
+  ``e_j = x_k - Θᵀ φ_j,k``, with the floor ``floor · S`` added (S the window's mean
+  ``|x_k - x_{k-1}|²``), enters a window of the mean squared error ``W_j = mu W_j + (1 - mu)
+  |e_j|²``, started from the first step's mean over all models (the same for every model, so
+  that a few samples alone do not decide); it is an arithmetic mean, so the large errors of a
+  mis-timed input change decide, not the quiet samples where every model is nearly right.
+  The chosen model changes to the best one when that is below ``(1 - hyst)`` times the chosen
+  one's, and ĥ is the vertex of the parabola through the chosen model's and its neighbours'
+  windowed errors (at most one grid step off the chosen candidate; no refinement at the
+  grid's ends). The excitation measure is the determinant of the unit-diagonal normalisation
+  of the chosen regressor's information (the product of its eigenvalues, in [0, 1]: 0 when
+  the regressor has stayed in a subspace within the memory of ``lam``, e.g. a constant input,
+  or before the first command has reached the chosen model); below ``info_min`` ĥ holds and
+  Θ is not fitted (:attr:`Estimator.excited`, the metric ``unexcited_tail``). Why (b): a model
+  whose input has not moved yet explains the plant's response by its pole and offset alone
+  (e^{A dt} above 1, a large offset), and the pair (Θ, ĥ) then locks onto a wrong point; with
+  a strong hysteresis a choice moves only on clear evidence (a 5-fold error ratio at the
+  default 0.8), so that the weak evidence of a slow sinusoid does not move ĥ along the curve
+  below. Assumptions: the delay lies in ``[h_min, h_max]``; the plant's
   parameters are constant or drift slowly against the memory ``1/(1 - lam)`` steps, and the
   delay is piecewise constant, changing at most about once per error window ``1/(1 - mu)``
-  steps (a change is detected within about that window; between grid points the model is
-  exact only to first order in the offset); the input must excite: a single steady sinusoid
+  steps (a change is detected within a few windows; between grid points the model is
+  exact only to first order in the offset, and ĥ may stay one grid step off until the
+  evidence beats the hysteresis); the input must excite: a single steady sinusoid
   leaves (Θ, h) undetermined along a curve, so the parameters are learnt from the loop's
   transients (its start, the changes of the delay) and then hold. Cost per step: the
   ``candidates`` dot products of size ``n + m + 1`` (one gather of ``candidates`` rows from the
-  input line), one ``(n + m + 1)``-square Cholesky solve (unrolled) and a few reductions.
+  input line), two ``(n + m + 1)``-square Cholesky factorisations (unrolled: the fit and the
+  excitation measure) and a few reductions over the candidates.
   The parameter estimates are not offered to the schemes' models (the predictors keep the
   nominal A, B).
 
