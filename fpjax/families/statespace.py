@@ -49,8 +49,14 @@ generalised:
 - otherwise (m < n without C, or several inputs with C) there is no unique rule: give
   ``controller.kp`` and ``controller.ki`` (refused before compiling, with that fix).
 
-Not available here (the scalar family has them): a time-varying true delay and online delay
-estimators.
+**Online delay estimators** (``estimator.name`` = ``timestamp``, ``supertwisting``,
+``gradient`` or ``bank``, :mod:`fpjax.estimator`): the same knobs as the scalar family's
+(``estimator.*``, declared once there and shared), for any (n, m); ``controller.h`` is the
+initial ĥ. The ``bank`` identifies the plant's n×n, n×m and n parameters with the delay. An
+estimator needs the sanz disturbance predictor and per-step delay lines (both refused
+otherwise before compiling).
+
+Not available here (the scalar family has it): a time-varying true delay.
 """
 from __future__ import annotations
 
@@ -61,6 +67,7 @@ import numpy as np
 
 from fpjax.closed_loop import Params
 from fpjax.controller import PIParams
+from fpjax.estimator import SIZED as EST_SIZED, EstimatorParams, check_bank
 from fpjax.families.base import (Family, check_reference_steps, common_structure,
                                  controller_structure)
 from fpjax.knobs import REQUIRED, RULE, Knob, KnobTable
@@ -93,10 +100,25 @@ def _entries(name: str, rows: int, cols: int) -> list:
     return [f"{name}.{i}.{j}" for i in range(rows) for j in range(cols)]
 
 
+def _scalar_table():
+    from fpjax.families.scalar import TABLE
+
+    return TABLE
+
+
+def _estimator_knobs() -> tuple:
+    """The online delay estimator's knobs, those of the scalar family (declared there once)."""
+    from fpjax.families.scalar import ESTIMATOR_KNOBS
+
+    return tuple(_scalar_table()[name] for name in ESTIMATOR_KNOBS)
+
+
 def _structure_knobs() -> tuple:
     return (
         *common_structure(),
         *controller_structure(),
+        _scalar_table()["estimator.name"],
+        _scalar_table()["estimator.candidates"],
     )
 
 
@@ -121,6 +143,7 @@ def _common_knobs() -> tuple:
              place="bound"),
         Knob("sim.tail_fraction", 1.0 / 3.0, label="tail window", lo=0.0, hi=1.0,
              open_lo=True, place="tail_fraction"),
+        *_estimator_knobs(),
     )
 
 
@@ -278,7 +301,7 @@ class StateSpaceFamily(Family):
     """LTI plants of any (n, m), with an optional tracked output C (module docstring)."""
 
     name = "statespace"
-    estimators = False
+    estimators = True
     varying_delay = False
     block_lines = True
     shape_keys = ARRAYS  # the raw config arrays :meth:`specialise` reads
@@ -397,7 +420,8 @@ class StateSpaceFamily(Family):
         unknown = fam.table.unknown(vals)
         if unknown:
             raise KeyError(_unknown_message(fam, unknown))
-        out = fam.table.complete(vals, (), what="statespace scenario")
+        out = fam.table.complete(vals, fam.groups(fam.structure(structure)),
+                                 what="statespace scenario")
         for name in ("controller.kp", "controller.ki"):
             got = [e for e in _entries(name, fam.dims[1], fam.dims[0]) if e in out]
             if got and len(got) != fam.dims[0] * fam.dims[1]:
@@ -409,12 +433,21 @@ class StateSpaceFamily(Family):
                                   "neither (the pole-placement rule with controller.lam)")
         return out
 
+    def groups(self, structure: Mapping) -> tuple:
+        return ("estimator",) if str(structure.get("estimator.name", "none")) != "none" else ()
+
     def check_structure(self, structure: Mapping, schemes=()) -> dict:
         s = super().check_structure(structure, schemes)
         if s["controller.disturbance"] == "finite_time" and s["controller.r"] > FT_MAX_ORDER:
             raise self.error(
                 f"controller.r={s['controller.r']}: controller.disturbance=finite_time "
                 f"supports r <= {FT_MAX_ORDER}: lower controller.r")
+        if s["estimator.name"] != "none" and s["controller.disturbance"] != "sanz":
+            raise self.error(
+                f"controller.disturbance={s['controller.disturbance']} with an online delay "
+                f"estimator (estimator={s['estimator.name']}) is not supported: the time-varying "
+                "predictor carries the sanz disturbance predictor only; set "
+                "controller.disturbance=sanz or estimator=none")
         return s
 
     def check_values(self, values: Mapping, structure: Mapping, where: str = "") -> None:
@@ -423,6 +456,10 @@ class StateSpaceFamily(Family):
         fam = self._bound(values)
         s = self.structure(structure)
         check_scalar_values(values, dt=s["dt"], capacity=self.capacity(s), where=where)
+        if s["estimator.name"] in EST_SIZED and "estimator.h_min" in values:
+            check_bank({k.split(".", 1)[1]: v for k, v in values.items()
+                        if k.startswith("estimator.")}, s["estimator.candidates"], s["dt"],
+                       names=_bank_names(), where=where)
         fam.table.check(values, where)
         for k in fam.table:  # lengths (scalars or a batch's columns: the last axis)
             if k.name not in values or k.structural:
@@ -487,6 +524,9 @@ class StateSpaceFamily(Family):
                      block=block, names={**FT_NAMES, **(names or {})},
                      disturbance=s["controller.disturbance"] if uses else "sanz",
                      r=s["controller.r"])
+        if s["estimator.name"] in EST_SIZED and getattr(params, "estimator", ()) != ():
+            check_bank(params.estimator, s["estimator.candidates"], s["dt"],
+                       names=_bank_names())
 
     def make_params(self, values, dtype=jnp.float64):
         fam = self._bound(values)
@@ -503,7 +543,9 @@ class StateSpaceFamily(Family):
         n, m, _, _ = self.dims
         return closed_loop(scheme, n=n, m=m, dt=s["dt"], capacity=self.capacity(s),
                            r=s["controller.r"], gain_rule=s["controller.gain_rule"],
-                           block=int(block), disturbance=s["controller.disturbance"])
+                           block=int(block), disturbance=s["controller.disturbance"],
+                           estimator=s["estimator.name"],
+                           estimator_candidates=s["estimator.candidates"])
 
     def make(self, scheme: str, values: Mapping | None = None, dtype=jnp.float64,
              block: int = 0, **structure):
@@ -559,13 +601,22 @@ def make_params(dims, values: Mapping, dtype=jnp.float64) -> Params:
     ref = RefParams(levels, times, amp, omega, phase)
     obs = ObserverParams(g("controller.p0"), g("controller.ft.L"), g("controller.ft.eps"),
                          jnp.reshape(g("controller.ft.lam"), (-1,)))
+    ep = ()
+    if "estimator.gamma" in values:
+        ep = EstimatorParams(*(g(f"estimator.{k}") for k in EstimatorParams._fields))
     return Params(plant, ModelParams(A, B, hm), PIParams(kp, ki), obs, ref, g("sim.bound"),
-                  g("sim.tail_fraction"), (), ())
+                  g("sim.tail_fraction"), (), ep)
 
 
 # --------------------------------------------------------------------------------------------
 # shapes of raw arrays (config values, numpy arrays, nested lists)
 # --------------------------------------------------------------------------------------------
+
+
+def _bank_names() -> dict:
+    from fpjax.families.scalar import _BANK_NAMES
+
+    return _BANK_NAMES
 
 
 def _mat(raw: Mapping, key: str):
