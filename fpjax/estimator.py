@@ -453,7 +453,7 @@ def _bank(n: int, m: int, dt: float, capacity: int, M: int, project) -> Estimato
                         jnp.where(inner, jnp.clip(gen, -a, b), 0.0))
         h = jnp.where(excited, project(ep, (N[jn] + off) * dt), s.h)
         # the parameters: least squares with forgetting on the chosen model (exact there),
-        # updated only while that model is the best one up to the hysteresis, in the window
+        # updated only while that model is the best one up to fit_tol, in the window
         # and in this step's error (so that the samples between a change of the delay and its
         # detection stay out)
         ph = phi[jn]

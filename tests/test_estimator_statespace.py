@@ -98,6 +98,7 @@ def test_no_recompilation_across_estimator_gains(servo):
     ({"estimator.h_max": 0.5}, {}, "estimator.h_max"),
     ({"estimator.h_min": 0.02, "estimator.h_max": 0.1}, {}, "estimator.candidates"),
     ({"controller.h": 0.2}, {}, "controller.h"),
+    ({"estimator.fit_tol": -0.1}, {}, "estimator.fit_tol"),
     ({}, {"estimator__candidates": 2}, "estimator.candidates"),
     ({}, {"controller__disturbance": "finite_time"}, "controller.disturbance"),
 ])
