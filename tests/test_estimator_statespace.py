@@ -128,3 +128,23 @@ def test_cli_servo_with_the_bank(tmp_path):
     z = np.load(tmp_path / "trajectory.npz")
     assert z["h_hat"][0, 0] == H0
     assert abs(z["h_hat"][0, -1] - H) <= max(0.02 * H, GRID)
+
+
+@pytest.mark.parametrize("over,match", [
+    (["estimator.lam=0"], "estimator.lam"),
+    (["estimator.candidates=2"], "estimator.candidates"),
+    (["estimator.h_max=0.5"], "estimator.h_max"),
+    (["controller.disturbance=finite_time"], "controller.disturbance"),
+])
+def test_cli_bad_settings_are_refused_in_config_keys(over, match):
+    from hydra import compose, initialize_config_dir
+
+    from fpjax.cli.paths import config_dir
+    from fpjax.cli.sim import prepare
+
+    with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
+        cfg = compose(config_name="sim", overrides=[
+            "plant=servo", "controller=proposed", "estimator=bank", f"dt={DT}",
+            f"h_max={H_MAX}", "controller.h=0.03", "disturbance=none", *over])
+    with pytest.raises(FpjaxInputError, match=match):
+        prepare(cfg)
