@@ -285,7 +285,7 @@ EST_RULES = (
     ("info_min", lambda v, dt: (v >= 0) & (v < 1), "must lie in [0, 1) (the bank's excitation "
      "threshold on the normalised information)"),
     ("fit_tol", lambda v, dt: v >= 0, "must be >= 0 (the bank fits its parameters while the "
-     "chosen model's error is within (1 + fit_tol) of the best one's), e.g. 0.2"),
+     "chosen model's error is within (1 + fit_tol) of the best one's), e.g. 0.9"),
 )
 
 
