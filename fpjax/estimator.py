@@ -46,26 +46,37 @@ the choices we made (and tested, ``tests/test_delay_estimation.py``). Kinds (``k
   squares with forgetting ``lam`` per step on the chosen model's regressor (information
   form ``R = lam R + φφᵀ``, ``r = lam r + φ xᵀ``, solved each step with a regularisation
   ``ridge · diag R`` toward the previous Θ, so that unexcited directions hold), and only in
-  steps where the chosen model is the best one up to the hysteresis both in this step's
+  steps where (a) the chosen model is the best one up to ``fit_tol`` both in this step's
   error and in the window (the samples between a change of the delay and its detection stay
-  out of Θ). Every model's a-priori error ``e_j = x_k - Θᵀ φ_j,k`` enters a window
-  ``J_j = mu J_j + (1 - mu) |e_j|²``; with the floor ``floor · S`` (S the window's mean
-  ``|x_k - x_{k-1}|²``) added, the chosen model changes to the best one when that is below
-  ``(1 - hyst)`` times the chosen one's, and ĥ is the vertex of the parabola through the
-  chosen model's and its neighbours' errors (at most one grid step off the chosen
-  candidate; no refinement at the grid's ends). The excitation measure is the determinant
-  of the unit-diagonal normalisation of R (the product of its eigenvalues, in [0, 1]: 0 when
-  the regressor has stayed in a subspace, e.g. a constant input, within the memory of
-  ``lam``); below ``info_min`` ĥ holds (:attr:`Estimator.excited`, the metric
-  ``unexcited_tail``). Assumptions: the delay lies in ``[h_min, h_max]``; the plant's
+  out of Θ) and (b) its regressor is excited (below). Every model's a-priori error
+  ``e_j = x_k - Θᵀ φ_j,k``, with the floor ``floor · S`` added (S the window's mean
+  ``|x_k - x_{k-1}|²``), enters a window of the mean squared error ``W_j = mu W_j + (1 - mu)
+  |e_j|²``, started from the first step's mean over all models (the same for every model, so
+  that a few samples alone do not decide); it is an arithmetic mean, so the large errors of a
+  mis-timed input change decide, not the quiet samples where every model is nearly right.
+  The chosen model changes to the best one when that is below ``(1 - hyst)`` times the chosen
+  one's, and ĥ is the vertex of the parabola through the chosen model's and its neighbours'
+  windowed errors (at most one grid step off the chosen candidate; no refinement at the
+  grid's ends). The excitation measure is the determinant of the unit-diagonal normalisation
+  of the chosen regressor's information (the product of its eigenvalues, in [0, 1]: 0 when
+  the regressor has stayed in a subspace within the memory of ``lam``, e.g. a constant input,
+  or before the first command has reached the chosen model); below ``info_min`` ĥ holds and
+  Θ is not fitted (:attr:`Estimator.excited`, the metric ``unexcited_tail``). Why (b): a model
+  whose input has not moved yet explains the plant's response by its pole and offset alone
+  (e^{A dt} above 1, a large offset), and the pair (Θ, ĥ) then locks onto a wrong point; with
+  a strong hysteresis a choice moves only on clear evidence (a 5-fold error ratio at the
+  default 0.8), so that the weak evidence of a slow sinusoid does not move ĥ along the curve
+  below. Assumptions: the delay lies in ``[h_min, h_max]``; the plant's
   parameters are constant or drift slowly against the memory ``1/(1 - lam)`` steps, and the
   delay is piecewise constant, changing at most about once per error window ``1/(1 - mu)``
-  steps (a change is detected within about that window; between grid points the model is
-  exact only to first order in the offset); the input must excite: a single steady sinusoid
+  steps (a change is detected within a few windows; between grid points the model is
+  exact only to first order in the offset, and ĥ may stay one grid step off until the
+  evidence beats the hysteresis); the input must excite: a single steady sinusoid
   leaves (Θ, h) undetermined along a curve, so the parameters are learnt from the loop's
   transients (its start, the changes of the delay) and then hold. Cost per step: the
   ``candidates`` dot products of size ``n + m + 1`` (one gather of ``candidates`` rows from the
-  input line), one ``(n + m + 1)``-square Cholesky solve (unrolled) and a few reductions.
+  input line), two ``(n + m + 1)``-square Cholesky factorisations (unrolled: the fit and the
+  excitation measure) and a few reductions over the candidates.
   The parameter estimates are not offered to the schemes' models (the predictors keep the
   nominal A, B).
 
@@ -91,7 +102,8 @@ EXOGENOUS = {"gradient": False, "supertwisting": True, "timestamp": True, "bank"
 USES = {"gradient": ("gamma", "eps", "l", "lz", "h_min", "h_max"),
         "supertwisting": ("k1", "k2", "reg", "h_min", "h_max"),
         "timestamp": ("lag", "quantum", "h_min", "h_max"),
-        "bank": ("lam", "mu", "hyst", "floor", "ridge", "info_min", "h_min", "h_max")}
+        "bank": ("lam", "mu", "hyst", "floor", "ridge", "info_min", "fit_tol", "h_min",
+                 "h_max")}
 # kinds whose size is structural (``candidates``: models in the bank), and the smallest size
 SIZED = {"bank": 3}
 DEFAULT_CANDIDATES = 101
@@ -117,11 +129,12 @@ class EstimatorParams(NamedTuple):
     floor: jnp.ndarray  # bank: error floor, a share of the window's mean |Δx|²
     ridge: jnp.ndarray  # bank: regularisation toward the previous estimate (share of diag R)
     info_min: jnp.ndarray  # bank: excitation threshold on the normalised information, [0, 1)
+    fit_tol: jnp.ndarray  # bank: the chosen model is fitted while within this share of the best
 
 
 DEFAULTS = dict(gamma=5.0, eps=1.0, l=20.0, lz=25.0, k1=3.0, k2=10.0, reg=1e-3, lag=0.05,
-                quantum=0.01, h_min=0.0, h_max=2.0, lam=0.9999, mu=0.99, hyst=0.2,
-                floor=1e-8, ridge=1e-10, info_min=1e-6)
+                quantum=0.01, h_min=0.0, h_max=2.0, lam=0.9999, mu=0.99, hyst=0.8,
+                floor=1e-8, ridge=1e-10, info_min=1e-6, fit_tol=0.9)
 
 
 class GradState(NamedTuple):
@@ -149,7 +162,7 @@ class BankState(NamedTuple):
     R: jnp.ndarray  # (p, p) information of the parameters (forgotten at lam)
     r: jnp.ndarray  # (p, n) Σ lam^i φ xᵀ
     theta: jnp.ndarray  # (p, n) parameter estimate [Φ; ΓB; Γd] shared by every model
-    J: jnp.ndarray  # (M,) window of log squared a-priori prediction errors
+    W: jnp.ndarray  # (M,) window of the squared a-priori prediction errors (mean, forgotten at mu)
     S: jnp.ndarray  # () windowed mean |x_k - x_{k-1}|² (the error floor's scale)
     j: jnp.ndarray  # () index of the chosen model (carried as a float)
     h: jnp.ndarray  # () the estimate
@@ -411,7 +424,12 @@ def _bank(n: int, m: int, dt: float, capacity: int, M: int, project) -> Estimato
         dx = x - s.x_prev
         Sx = ep.mu * s.S + (1.0 - ep.mu) * jnp.sum(dx * dx)
         e2 = jnp.sum(e * e, axis=1) + ep.floor * Sx + 1e-300  # floored squared errors
-        J = ep.mu * s.J + (1.0 - ep.mu) * jnp.log(e2)  # log of the window's geometric mean
+        # the window's mean squared error (an arithmetic mean: the large errors of a mis-timed
+        # transient decide, not the quiet samples where every model is nearly right), started
+        # from the first step's mean over the models, the same for all (a prior worth one
+        # window: the first few samples alone do not decide)
+        W = ep.mu * jnp.where(k <= 1, jnp.mean(e2), s.W) + (1.0 - ep.mu) * e2
+        J = jnp.log(W)
         # the choice: smallest windowed error, with hysteresis, only when excited
         cur = s.j.astype(jnp.int32)
         best = jnp.argmin(J)
@@ -419,7 +437,7 @@ def _bank(n: int, m: int, dt: float, capacity: int, M: int, project) -> Estimato
         switch = excited & (J[best] < jnp.log1p(-ep.hyst) + J[cur])
         jn = jnp.where(switch, best, cur)
         # refinement: the vertex of the parabola through the chosen model's and its
-        # neighbours' geometric-mean errors (relative to the chosen one's)
+        # neighbours' windowed errors (relative to the chosen one's)
         jm, jp = jnp.maximum(jn - 1, 0), jnp.minimum(jn + 1, M - 1)
         Jm = jnp.exp(jnp.minimum(J[jm] - J[jn], 60.0))
         Jp = jnp.exp(jnp.minimum(J[jp] - J[jn], 60.0))
@@ -435,17 +453,12 @@ def _bank(n: int, m: int, dt: float, capacity: int, M: int, project) -> Estimato
                         jnp.where(inner, jnp.clip(gen, -a, b), 0.0))
         h = jnp.where(excited, project(ep, (N[jn] + off) * dt), s.h)
         # the parameters: least squares with forgetting on the chosen model (exact there),
-        # updated only while that model is the best one up to the hysteresis, in the window
+        # updated only while that model is the best one up to fit_tol, in the window
         # and in this step's error (so that the samples between a change of the delay and its
         # detection stay out)
         ph = phi[jn]
-        fit = (e2[jn] <= (1.0 + ep.hyst) * jnp.min(e2)) & (J[jn] <= jnp.log1p(ep.hyst) + J[best])
-        R = ep.lam * s.R + ph[:, None] * ph[None, :]
-        r = ep.lam * s.r + ph[:, None] * x[None, :]
-        D = jnp.diagonal(R)
-        w = ep.ridge * D + 1e-300
-        theta, _ = _chol_solve(R + w[:, None] * eye, r + w[:, None] * s.theta)
-        R, r, theta = (jnp.where(fit, a, b) for a, b in ((R, s.R), (r, s.r), (theta, s.theta)))
+        fit = ((e2[jn] <= (1.0 + ep.fit_tol) * jnp.min(e2))
+               & (J[jn] <= jnp.log1p(ep.fit_tol) + J[best]))
         # excitation: the information of the chosen model's regressor over the memory of lam
         # (every step), its determinant normalised by its diagonal, a regressor that has
         # stayed (nearly) zero counting as unexcited (its diagonal floored at 1e-12 of the
@@ -454,8 +467,18 @@ def _bank(n: int, m: int, dt: float, capacity: int, M: int, project) -> Estimato
         De = jnp.diagonal(Re)
         _, piv = _chol_solve(Re + (ep.ridge * De + 1e-300)[:, None] * eye, jnp.zeros((p, 1)))
         info = jnp.prod(piv / (De * (1.0 + ep.ridge) + 1e-12 * jnp.max(De) + 1e-300))
+        # ... and only with excitation (this step's information included): before the first
+        # command has reached the chosen model, or while its regressor stays in a subspace, a
+        # fit would explain the plant's response by the pole and the offset alone
+        fit = fit & (info >= ep.info_min)
+        R = ep.lam * s.R + ph[:, None] * ph[None, :]
+        r = ep.lam * s.r + ph[:, None] * x[None, :]
+        D = jnp.diagonal(R)
+        w = ep.ridge * D + 1e-300
+        theta, _ = _chol_solve(R + w[:, None] * eye, r + w[:, None] * s.theta)
+        R, r, theta = (jnp.where(fit, a, b) for a, b in ((R, s.R), (r, s.r), (theta, s.theta)))
         live = k > 0  # no interval has elapsed at k = 0
-        new = BankState(buf, x, R, r, theta, J, Sx, jn.astype(s.j.dtype), h, info, Re)
+        new = BankState(buf, x, R, r, theta, W, Sx, jn.astype(s.j.dtype), h, info, Re)
         keep = lambda a, b: jnp.where(live, b, a)  # noqa: E731
         out = BankState(buf, *(keep(a, b) for a, b in zip(s[1:], new[1:])))
         return out, out.h
