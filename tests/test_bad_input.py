@@ -118,7 +118,7 @@ SIM = [
     (['plant=uav', 'controller=proposed', 'plant.Ixx=0'], 'plant.Ixx/Iyy/Izz must be > 0'),
     (['plant=uav', 'controller=proposed', 'controller.p0=0'], 'controller.p0'),
     (['plant=uav', 'compare=[proposed,lechappe]'], "unknown controller 'lechappe' for plant=uav"),
-    (['plant=uav', 'controller=proposed', 'estimator=gradient'], 'estimator is available for scalar plants only'),
+    (['plant=uav', 'controller=proposed', 'estimator=gradient'], 'estimator is not available for plant family uav'),
     (['plant=uav', 'controller=proposed', 'plant.h=5'], 'plant.h'),
     (['plant=uav', 'controller=proposed', 'plant.h=abc'], 'plant.h'),
     (['plant=uav', 'controller=proposed', 'plant.control.k1p=abc'], 'plant.control.k1p'),

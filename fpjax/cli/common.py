@@ -316,8 +316,12 @@ def check_cfg(cfg: DictConfig, schemes: list[str], kind: "ConfigKind | None" = N
         raise FpjaxInputError(f"estimator={estimator_name(cfg)} is unknown: choose one of "
                               f"{list(EST_KINDS)}")
     if estimator_name(cfg) != "none" and not kind.family.estimators:
-        raise FpjaxInputError(f"an online delay estimator is available for scalar plants "
-                              f"only (plant={kind.name}): set estimator=none")
+        from fpjax import families
+
+        have = [n for n in families.names() if families.get(n).estimators]
+        raise FpjaxInputError(f"an online delay estimator is not available for plant family "
+                              f"{kind.name} (plant={kind.name}); the families with estimators: "
+                              f"{have}: set estimator=none")
     ct = cfg.get("controller", None)
     if ct is not None:
         if str(ct.get("gain_rule", "binomial")) not in GAIN_RULES:
