@@ -21,7 +21,8 @@ import time  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fpjax import uav  # noqa: E402
+from fpjax.families import uav as uav_family
+from fpjax.loops import uav as uav_model  # noqa: E402
 from fpjax.families.uav import make_batch as uav_make_batch  # noqa: E402
 from fpjax.batch import simulator as batch_simulator, run_in_chunks  # noqa: E402
 from fpjax.simulate import simulate  # noqa: E402
@@ -50,9 +51,9 @@ def main():
              f"{os.getloadavg()[0]:.1f}", "",
              "| run | compile + first run [s] | run [s] | scenario-steps/s | RMS x / y / z [m] |",
              "|---|---|---|---|---|"]
-    p = uav.uav_params()
+    p = uav_family.uav_params()
     for scheme in ("proposed", "sanz2017"):
-        loop = uav.uav_loop(scheme, dt=dt, capacity=cap)
+        loop = uav_model.uav_loop(scheme, dt=dt, capacity=cap)
         fn = jax.jit(lambda p, loop=loop: simulate(loop, p, T))
         res, first = timed(fn, p)
         res, run = timed(fn, p)
@@ -60,9 +61,9 @@ def main():
         lines.append(f"| {scheme}, 1 scenario | {first:.2f} | {run:.3f} | {steps / run:.3g} | "
                      f"{rms} |")
     hs = np.linspace(0.0, 1.5, a.batch)
-    batch = uav_make_batch({**uav.DEFAULTS, "plant.h": hs})
+    batch = uav_make_batch({**uav_family.DEFAULTS, "plant.h": hs})
     for scheme in ("proposed", "sanz2017"):
-        loop = uav.uav_loop(scheme, dt=dt, capacity=cap)
+        loop = uav_model.uav_loop(scheme, dt=dt, capacity=cap)
         fn = batch_simulator(loop, T)
         if a.chunk:
             call = lambda b, fn=fn: run_in_chunks(fn, b, a.chunk)  # noqa: E731
@@ -83,10 +84,10 @@ def main():
     # block-mode delay lines (plant and controller) where every delay allows them
     hs2 = np.linspace(0.5, 1.5, a.batch)
     D = block_for(0.5, dt)
-    batch2 = uav_make_batch({**uav.DEFAULTS, "plant.h": hs2})
+    batch2 = uav_make_batch({**uav_family.DEFAULTS, "plant.h": hs2})
     for blk in (0, D):
         try:
-            loop = uav.uav_loop("proposed", dt=dt, capacity=cap, block=blk)
+            loop = uav_model.uav_loop("proposed", dt=dt, capacity=cap, block=blk)
         except TypeError:  # a version without block-mode UAV lines
             continue
         fn = batch_simulator(loop, T)

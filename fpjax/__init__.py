@@ -61,17 +61,17 @@ from fpjax.plant import PlantParams, lti_plant  # noqa: E402
 from fpjax.observer import ObserverParams, disturbance_predictor, observer_gains  # noqa: E402
 from fpjax.predictor import ModelParams, predictor  # noqa: E402
 from fpjax.controller import PIParams, pi_controller, double_pole_gains  # noqa: E402
-from fpjax.closed_loop import SCHEMES, Params, closed_loop  # noqa: E402
+from fpjax.loops.lti import SCHEMES, Params, closed_loop  # noqa: E402
 from fpjax.batch import simulator as batch_simulator  # noqa: E402
 from fpjax.simulate import Metrics, METRIC_NAMES, simulate  # noqa: E402
 from fpjax.validate import FpjaxInputError, check_params  # noqa: E402
-from fpjax import nonlinear, presets, uav  # noqa: E402
+from fpjax import nonlinear, presets  # noqa: E402
 
 __all__ = [
     "cast", "delay_line", "split_delay", "RefParams", "reference", "steps_reference",
     "sine_reference", "PlantParams", "lti_plant", "ObserverParams", "disturbance_predictor",
     "observer_gains", "ModelParams", "predictor", "PIParams", "pi_controller",
     "double_pole_gains", "SCHEMES", "Params", "closed_loop", "Metrics", "METRIC_NAMES",
-    "simulate", "batch_simulator", "FpjaxInputError", "check_params", "presets", "nonlinear", "uav",
+    "simulate", "batch_simulator", "FpjaxInputError", "check_params", "presets", "nonlinear",
     "cache",
 ]

@@ -7,7 +7,7 @@ the two held commands that the interval ``[t_k, t_k + dt)`` sees through the del
 *true* matrices computed in the graph, so ΔA, ΔB and h are ordinary batchable leaves.
 
 With ``varying_delay=True`` the true delay ``h_k`` arrives as a per-step input (the profiles
-of :class:`fpjax.closed_loop.DelayProfile`), held over ``[t_k, t_k + dt)``: the step applies the
+of :class:`fpjax.loops.lti.DelayProfile`), held over ``[t_k, t_k + dt)``: the step applies the
 commands issued at ``t - h_k``, read from the command history (commands may repeat when h grows
 faster than time, or be skipped when it drops); ``Γ_b(f_k)`` is then evaluated each step by a
 Taylor series of the φ-function, exact to round-off while ``‖A+ΔA‖ dt <= 0.5`` (checked before

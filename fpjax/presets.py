@@ -1,4 +1,4 @@
-"""Named plant presets and a one-call constructor of :class:`fpjax.closed_loop.Params`.
+"""Named plant presets and a one-call constructor of :class:`fpjax.loops.lti.Params`.
 
 ``dcmotor`` is the seed's Table II: ``a = -1/1.1 s⁻¹``, ``b = 894/1.1``, ``Δa = -0.2 a``,
 ``Δb = +0.2 b``, ``d = 5``, ``h = 1 s``, ``ω(0) = 0`` (r/min).
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from fpjax.closed_loop import DelayProfile, Params
+from fpjax.loops.lti import DelayProfile, Params
 from fpjax.controller import PIParams, double_pole_gains
 from fpjax.estimator import estimator_params
 from fpjax.observer import LEVANT_LAMBDA, ObserverParams
@@ -30,7 +30,7 @@ def scalar_params(*, a, b, da=0.0, db=0.0, d=0.0, h=1.0, h_model=None, x0=0.0, u
     Gains default to the double-pole rule with ``λ = lam``; ``h_model`` defaults to ``h``.
     ``p0`` is [5]'s observer pole; ``ft_L``, ``ft_eps``, ``ft_lam`` (default Levant's λ) the
     finite-time predictor's gains (:class:`fpjax.observer.ObserverParams`).
-    ``delay_profile``: the fields of :class:`fpjax.closed_loop.DelayProfile` in order (a
+    ``delay_profile``: the fields of :class:`fpjax.loops.lti.DelayProfile` in order (a
     tuple, or a dict by name); ``estimator``: a dict of :class:`fpjax.estimator.
     EstimatorParams` gains (defaults filled).
     """

@@ -20,7 +20,7 @@ import numpy as np
 from jax import lax
 
 from fpjax import stability as stab
-from fpjax.closed_loop import ClosedLoop, Params
+from fpjax.loops.lti import ClosedLoop, Params
 
 METRIC_NAMES = ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae", "ise", "diverged",
                 "t_diverge", "growth_rate", "growth_freq", "growth_tol", "verdict", "growth_note")

@@ -26,10 +26,10 @@ Pure JAX + optax (no Hydra). The pieces:
 Any plant family tunes the same way: :class:`Problem` takes the family's batch constructor
 (``make_batch``, knob columns → batched params; default
 :func:`fpjax.families.scalar.make_batch`) and :func:`check_specs` / :func:`sampler_of` its knob
-names (``knobs``; default the scalar family's). The UAV: ``system=fpjax.uav.uav_loop(...)``,
-``make_batch=fpjax.families.uav.make_batch``, ``knobs=fpjax.uav.KNOBS`` (its gains
+names (``knobs``; default the scalar family's). The UAV: ``system=fpjax.loops.uav.uav_loop(...)``,
+``make_batch=fpjax.families.uav.make_batch``, ``knobs=fpjax.families.uav.KNOBS`` (its gains
 ``plant.control.k1p`` ... ``k2d``, ``rate_ff``, ``rate_tau``; its observer ``controller.p0``),
-base values from :func:`fpjax.uav.complete`.
+base values from :func:`fpjax.families.uav.complete`.
 
 Barrier design. During tuning the divergence bound is raised (``train_bound``, default 1e100
 in float64): an unstable loop then simply accumulates an exponentially growing ISE, and the soft

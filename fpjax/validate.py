@@ -206,7 +206,7 @@ def check_finite_time(L, eps, lam, *, r: int, names: dict | None = None,
             FiniteTimeGainWarning, stacklevel=2)
 def profile_bounds(h, amp=0.0, jitter=0.0, levels=(), rate=0.0, ramp_start=0.0,
                    ramp_end=0.0, walk_bound=0.0):
-    """``(lowest, highest)`` true delay a profile (:class:`fpjax.closed_loop.DelayProfile`)
+    """``(lowest, highest)`` true delay a profile (:class:`fpjax.loops.lti.DelayProfile`)
     can reach, per scenario (NumPy; conservative: every part at its extreme at once)."""
     h = np.asarray(h, float)
     lv = np.asarray(levels, float)
@@ -320,7 +320,7 @@ def check_estimator(ep, h_model, *, dt: float, capacity: int, h_max_key: str = "
 def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
                  batched: bool = False, block: int = 0, disturbance: str = "sanz",
                  r: int | None = None):
-    """Validate a :class:`fpjax.closed_loop.Params` (one scenario, or a batch if ``batched``).
+    """Validate a :class:`fpjax.loops.lti.Params` (one scenario, or a batch if ``batched``).
 
     Checks: every leaf finite; shapes consistent (A (n,n), B (n,m), ...); true and model
     delays within ``[0, (capacity-2) dt]`` (and at least ``(block + 1) dt`` for a loop in

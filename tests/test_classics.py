@@ -49,7 +49,7 @@ def test_classic_modules_use_only_the_public_api():
 
 
 def test_the_import_checker_fails_on_a_private_import(tmp_path):
-    src = "from fpjax.closed_loop import _SchemeView\n"
+    src = "from fpjax.loops.lti import _SchemeView\n"
     bad = [n for n in ast.walk(ast.parse(src)) if isinstance(n, ast.ImportFrom)
            and (n.module not in schemes.PUBLIC_API or any(a.name.startswith("_")
                                                           for a in n.names))]

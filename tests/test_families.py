@@ -109,14 +109,14 @@ def test_a_huge_delay_buffer_is_refused_before_anything_is_allocated():
         fam.make("proposed", MOTOR, h_max=1e7)
 
 
-def test_uav_family_matches_the_uav_module():
-    from fpjax import uav
+def test_uav_family_matches_its_knob_table():
+    from fpjax.families import uav as uav_family
 
     fam = families.get("uav")
-    assert set(fam.table.numeric) == set(uav.KNOBS)
+    assert set(fam.table.numeric) == set(uav_family.KNOBS)
     loop, p = fam.make("sanz2017", {}, dt=0.01)
     assert fam.observer_order("sanz2017", fam.structure()) == 0
-    assert float(p.plant.h) == uav.DEFAULTS["plant.h"]
+    assert float(p.plant.h) == uav_family.DEFAULTS["plant.h"]
 
 
 def test_a_new_family_is_one_registration():

@@ -257,19 +257,20 @@ def test_knobs_reach_the_params():
 
 
 def test_uav_per_axis_finite_time_predictors_recover_the_constant_disturbances():
-    from fpjax import uav
+    from fpjax.families import uav as uav_family
+    from fpjax.loops import uav as uav_model
 
-    sys = uav.uav_loop("proposed", dt=0.01, capacity=202, r=2, disturbance="finite_time")
+    sys = uav_model.uav_loop("proposed", dt=0.01, capacity=202, r=2, disturbance="finite_time")
     # without drag the lumped per-axis disturbances are the constant external accelerations
     # (up to the small gyroscopic terms and the thrust direction's mean over a step)
-    p = uav.make_params(uav.complete({"controller.ft.L": 10.0, "plant.drag": 0.0}))
+    p = uav_family.make_params(uav_family.complete({"controller.ft.L": 10.0, "plant.drag": 0.0}))
     tr = jax.jit(lambda p: simulate(sys, p, 40.0, record_every=100).trace)(p)
     d = np.asarray(p.plant.f.d)  # position then attitude axes
     np.testing.assert_allclose(np.asarray(tr.dhat)[-1], d, atol=1e-3)
     assert not bool(np.any(np.isnan(np.asarray(tr.x))))
-    uav.check_uav_params(p, dt=0.01, capacity=202, disturbance="finite_time")
+    uav_family.check_uav_params(p, dt=0.01, capacity=202, disturbance="finite_time")
     with pytest.raises(FpjaxInputError, match="controller.ft.eps"):
-        uav.check_uav_params(uav.make_params(uav.complete({"controller.ft.eps": 0.0})), dt=0.01,
+        uav_family.check_uav_params(uav_family.make_params(uav_family.complete({"controller.ft.eps": 0.0})), dt=0.01,
                              capacity=202, disturbance="finite_time")
 
 

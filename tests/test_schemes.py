@@ -75,7 +75,7 @@ def test_no_scheme_name_lists_outside_the_registry():
 
 
 def test_loop_facts_come_from_the_scheme():
-    from fpjax.closed_loop import closed_loop
+    from fpjax.loops.lti import closed_loop
 
     kw = dict(n=1, m=1, dt=1e-2, capacity=60, r=1)
     assert closed_loop("du", **kw).linear and closed_loop("truncated", **kw).linear

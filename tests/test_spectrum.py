@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import fpjax
-from fpjax.closed_loop import Params
+from fpjax.loops.lti import Params
 from fpjax.controller import PIParams
 from fpjax.observer import ObserverParams
 from fpjax.plant import PlantParams

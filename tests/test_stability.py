@@ -74,7 +74,7 @@ def test_sigma_is_the_rightmost_lambert_w_root_of_the_p_loop(pi_loop):
 @pytest.mark.slow
 def test_twin_equals_tangent_on_an_lti_loop():
     """The free twin (linear loops) and the jvp tangent (any loop) measure the same σ, ω."""
-    loop = fpjax.closed_loop("proposed", n=1, m=1, dt=1e-3, capacity=1100, r=1)
+    loop = fpjax.closed_loop("proposed", n=1, m=1, dt=1e-2, capacity=110, r=1)
     p = dcmotor_params(p0=1.0, h=0.6)
     a = jax.jit(lambda q: simulate(loop, q, 20.0, stability="trajectory").metrics)(p)
     b = jax.jit(lambda q: simulate(loop._replace(linear=False), q, 20.0,
@@ -208,8 +208,8 @@ def test_analysis_window_measures_what_the_whole_run_measures():
     assert window_start(20000, 1e-3, 1.6) == 20000 - 10000 - 6400
     assert window_start(40000, 1e-3, 5.1) == 0
     p = [dcmotor_params(p0=10.0), dcmotor_params(p0=1.0, h=0.6)]
-    part = _growth(fpjax.closed_loop("proposed", n=1, m=1, dt=1e-3, capacity=1100, r=2), p, 40.0)
-    big = fpjax.closed_loop("proposed", n=1, m=1, dt=1e-3, capacity=5100, r=2)
+    part = _growth(fpjax.closed_loop("proposed", n=1, m=1, dt=1e-2, capacity=110, r=2), p, 40.0)
+    big = fpjax.closed_loop("proposed", n=1, m=1, dt=1e-2, capacity=510, r=2)
     m = batch_simulator(big, 40.0, stability="trajectory")(stack(p))[0]
     whole = [np.asarray(getattr(m, f)) for f in ("growth_rate", "growth_freq", "growth_tol",
                                                   "verdict")]

@@ -227,11 +227,12 @@ def test_the_import_graph_has_no_cycle():
 
 
 def test_one_door_per_room():
-    """The compatibility modules are gone; the batch layer is fpjax.batch alone."""
+    """The compatibility modules are gone (the loops live in fpjax.loops, the families in
+    fpjax.families); the batch layer is fpjax.batch alone."""
     import fpjax
     import fpjax.simulate as sm
 
-    for gone in ("sweep", "scenarios", "parallel"):
+    for gone in ("sweep", "scenarios", "parallel", "closed_loop", "uav"):
         assert not (ROOT / "fpjax" / f"{gone}.py").exists(), gone
     for name in ("batch_simulator", "run_in_chunks", "stack", "broadcast", "to_numpy"):
         assert not hasattr(sm, name), name

@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fpjax import uav
+from fpjax.families import uav as uav_family
+from fpjax.loops import uav as uav_model
 from fpjax.nonlinear import rk4_plant
 from fpjax.predictor import ModelParams, predictor
 from fpjax.simulate import simulate
@@ -25,7 +26,7 @@ def sim_fn(scheme, T, record_every=0):
     """One jitted simulator per (scheme, T): tests share compiled programs."""
     key = (scheme, T, record_every)
     if key not in _FNS:
-        loop = uav.uav_loop(scheme, dt=DT, capacity=CAP)
+        loop = uav_model.uav_loop(scheme, dt=DT, capacity=CAP)
         # (no σ: the tangent's compile is not what these tests check)
         _FNS[key] = jax.jit(lambda p: simulate(loop, p, T, record_every=record_every,
                                                stability=False))
@@ -48,21 +49,21 @@ def numpy_field(x, u, g=9.81, c=0.01, I=(0.032, 0.032, 0.064), d=(-0.3,) * 3 + (
 
 
 def test_vector_field_matches_numpy_model_and_mixing():
-    p = uav.uav_params().plant.f
+    p = uav_family.uav_params().plant.f
     rng = np.random.default_rng(0)
     for _ in range(5):
         x = rng.normal(size=12) * 0.5
         u = np.array([9.81, 0, 0, 0]) + rng.normal(size=4)
-        np.testing.assert_allclose(np.asarray(uav.uav_vector_field(p, jnp.asarray(x),
+        np.testing.assert_allclose(np.asarray(uav_model.uav_vector_field(p, jnp.asarray(x),
                                                                    jnp.asarray(u))),
                                    numpy_field(x, u), rtol=1e-13, atol=1e-13)
-    lam = uav.mixing_matrix()
-    F = uav.motor_forces(uav.hover_input(9.81), lam)
+    lam = uav_model.mixing_matrix()
+    F = uav_model.motor_forces(uav_model.hover_input(9.81), lam)
     np.testing.assert_allclose(np.asarray(F), 9.81 / (4 * 1.11) * np.ones(4), rtol=1e-14)
     x = jnp.asarray(rng.normal(size=12))
-    mp = uav.MotorPhys(p, lam)
-    np.testing.assert_allclose(np.asarray(uav.uav_motor_vector_field(mp, x, F)),
-                               np.asarray(uav.uav_vector_field(p, x, lam @ F)), atol=1e-14)
+    mp = uav_model.MotorPhys(p, lam)
+    np.testing.assert_allclose(np.asarray(uav_model.uav_motor_vector_field(mp, x, F)),
+                               np.asarray(uav_model.uav_vector_field(p, x, lam @ F)), atol=1e-14)
 
 
 def test_double_integrator_prediction_matches_core_predictor():
@@ -88,8 +89,8 @@ def test_double_integrator_prediction_matches_core_predictor():
             w_prev = jnp.where(k > 0, ws[k - 1], 0.0)
             buf = line.push(buf, k - 1, w_prev[None])
             w_old = line.tap(buf, k - 1, N)[0]
-            S0, S1 = uav.window_sums_update(S0, S1, w_prev, w_old, N)
-            Xq, Xv = uav.double_integrator_prediction(x[0], x[1], S0, S1, w_old, h, N, f, dt)
+            S0, S1 = uav_model.window_sums_update(S0, S1, w_prev, w_old, N)
+            Xq, Xv = uav_model.double_integrator_prediction(x[0], x[1], S0, S1, w_old, h, N, f, dt)
             s, (X, _, _) = pr.step(c, s, (k, x, w_prev[None]))
             x = x + dt * jnp.array([x[1], 0.1])
             return (s, buf, S0, S1, x), (jnp.stack([Xq, Xv]), X)
@@ -112,10 +113,10 @@ def test_rk4_uav_plant_converges_at_fourth_order():
     t = dt * np.arange(steps)
     us = jnp.asarray(np.stack([9.81 + np.sin(2 * t), 6 * np.sin(3 * t), 6 * np.cos(2.5 * t),
                                5 * np.sin(4 * t + 1)], axis=1))
-    p = uav.uav_params().plant._replace(h=jnp.asarray(h))
+    p = uav_family.uav_params().plant._replace(h=jnp.asarray(h))
 
     def final(sub):
-        plant = rk4_plant(uav.uav_vector_field, 12, 4, dt, sub, 16)
+        plant = rk4_plant(uav_model.uav_vector_field, 12, 4, dt, sub, 16)
         c = plant.discretise(p)
         s, _ = jax.lax.scan(lambda s, ku: (plant.step(c, s, ku)[0], None), plant.init(p),
                             (jnp.arange(steps, dtype=jnp.int32), us))
@@ -135,11 +136,11 @@ def test_hover_holds_exactly_and_disturbance_is_recovered():
     constant disturbances on, the r = 2 predictor recovers them and the UAV settles at hover."""
     fn = sim_fn("proposed", 60.0, record_every=10)  # the program of the figure-eight test
     still = dict(plant__reference__x_amp=0.0, plant__reference__y_amp=0.0)
-    res = fn(uav.uav_params(plant__disturbance__scale=0.0, **still))
+    res = fn(uav_family.uav_params(plant__disturbance__scale=0.0, **still))
     x = np.asarray(res.trace.x)
     assert np.max(np.abs(x[:, 2] - 10.0)) < 1e-12
     assert np.max(np.abs(np.delete(x, 2, axis=1))) < 1e-12
-    res = fn(uav.uav_params(**still))
+    res = fn(uav_family.uav_params(**still))
     assert not bool(res.metrics.diverged)
     np.testing.assert_allclose(np.asarray(res.trace.dhat[-1]), [-0.3] * 3 + [-0.2] * 3,
                                atol=1e-6)
@@ -151,7 +152,7 @@ def test_hover_holds_exactly_and_disturbance_is_recovered():
 def test_proposed_tracks_figure_eight_far_better_than_baseline():
     """Fig. 6: the proposed controller (references at t+h, r = 2) against [7] (current
     references, r = 0). Prop. 1 shows in [7]: it tracks the *delayed* reference."""
-    p = uav.uav_params()
+    p = uav_family.uav_params()
     mp = sim_fn("proposed", 60.0, record_every=10)(p).metrics  # the hover test's program
     mb = sim_fn("sanz2017", 60.0)(p).metrics
     rp, rb = np.asarray(mp.rms_e_tail), np.asarray(mb.rms_e_tail)
@@ -163,16 +164,17 @@ def test_proposed_tracks_figure_eight_far_better_than_baseline():
 
 BATCH_SCRIPT = """
 import json, numpy as np
-from fpjax import uav
+from fpjax.families import uav as uav_family
+from fpjax.loops import uav as uav_model
 from fpjax.families.uav import make_batch as uav_make_batch
 from fpjax.batch import simulator as batch_simulator
 from fpjax.validate import capacity_for
-loop = uav.uav_loop("proposed", dt=0.01, capacity=capacity_for(2.0, 0.01))
+loop = uav_model.uav_loop("proposed", dt=0.01, capacity=capacity_for(2.0, 0.01))
 fn = batch_simulator(loop, 2.0, stability=False)
 hs = np.linspace(0.0, 1.5, 1000)
-m1 = fn(uav_make_batch({**uav.DEFAULTS, "plant.h": hs}))[0]
-m2 = fn(uav_make_batch({**uav.DEFAULTS, "plant.h": hs[::-1] * 0.9}))[0]
-one = fn(uav_make_batch({**uav.DEFAULTS, "plant.h": np.full(1000, hs[500] * 0.9)}))[0]
+m1 = fn(uav_make_batch({**uav_family.DEFAULTS, "plant.h": hs}))[0]
+m2 = fn(uav_make_batch({**uav_family.DEFAULTS, "plant.h": hs[::-1] * 0.9}))[0]
+one = fn(uav_make_batch({**uav_family.DEFAULTS, "plant.h": np.full(1000, hs[500] * 0.9)}))[0]
 print(json.dumps({"cache": fn._cache_size(), "iae1": np.asarray(m1.iae).tolist(),
                   "iae2": np.asarray(m2.iae).tolist(), "one": np.asarray(one.iae)[0].tolist()}))
 """
@@ -264,16 +266,16 @@ def test_uav_is_a_closed_loop_and_block_mode_lines_match_per_step():
     lines (plant and controller) give the per-step lines' numbers to round-off (the window
     sums are re-synchronised branchlessly instead of from the ring), fractional delays and a
     model-delay mismatch included; a block longer than the delays allow is refused."""
-    from fpjax.closed_loop import ClosedLoop, freeze_state
+    from fpjax.loops.lti import ClosedLoop, freeze_state
 
     D, T = 16, 4.0
-    per = uav.uav_loop("proposed", dt=DT, capacity=CAP)
-    blk = uav.uav_loop("proposed", dt=DT, capacity=CAP, block=D)
+    per = uav_model.uav_loop("proposed", dt=DT, capacity=CAP)
+    blk = uav_model.uav_loop("proposed", dt=DT, capacity=CAP, block=D)
     assert isinstance(blk, ClosedLoop) and blk.freeze is freeze_state and blk.block == D
     assert blk.n_out == 3 and not blk.linear
-    p = uav_make_batch({**uav.DEFAULTS, "plant.h": np.array([0.5, 0.735]),
+    p = uav_make_batch({**uav_family.DEFAULTS, "plant.h": np.array([0.5, 0.735]),
                         "controller.h": np.array([0.5, 0.7])})
-    uav.check_uav_params(p, dt=DT, capacity=CAP, block=D)
+    uav_family.check_uav_params(p, dt=DT, capacity=CAP, block=D)
 
     def run(loop):
         f = jax.jit(jax.vmap(lambda q: simulate(loop, q, T, record_every=D, stability=False)))
@@ -286,7 +288,7 @@ def test_uav_is_a_closed_loop_and_block_mode_lines_match_per_step():
     np.testing.assert_allclose(np.asarray(b.metrics.iae), np.asarray(a.metrics.iae),
                                rtol=1e-9)
     with pytest.raises(FpjaxInputError, match="sim.block"):
-        uav.check_uav_params(p, dt=DT, capacity=CAP, block=64)
+        uav_family.check_uav_params(p, dt=DT, capacity=CAP, block=64)
 
 
 @pytest.mark.slow
@@ -296,13 +298,13 @@ def test_uav_gains_tune_through_the_library_tuner():
     matches a central finite difference of the same objective (same scenarios)."""
     from fpjax import tune as tu
 
-    loop = uav.uav_loop("proposed", dt=DT, capacity=capacity_for(1.0, DT))
+    loop = uav_model.uav_loop("proposed", dt=DT, capacity=capacity_for(1.0, DT))
     specs = (tu.ParamSpec("plant.control.k1p", 0.15), tu.ParamSpec("plant.control.k2p", 6.0))
-    tu.check_specs(specs, ("plant.h",), knobs=uav.KNOBS)
+    tu.check_specs(specs, ("plant.h",), knobs=uav_family.KNOBS)
     with pytest.raises(FpjaxInputError, match="plant.control.k1p"):
-        tu.check_specs((tu.ParamSpec("controller.kp", 1.0),), knobs=uav.KNOBS)
-    sampler, lo, hi = tu.sampler_of({"plant.h": (0.3, 0.5)}, knobs=uav.KNOBS)
-    base = tu.base_arrays({**uav.complete({}), "sim.bound": 1e100})
+        tu.check_specs((tu.ParamSpec("controller.kp", 1.0),), knobs=uav_family.KNOBS)
+    sampler, lo, hi = tu.sampler_of({"plant.h": (0.3, 0.5)}, knobs=uav_family.KNOBS)
+    base = tu.base_arrays({**uav_family.complete({}), "sim.bound": 1e100})
     prob = tu.Problem(loop, specs, sampler, T=4.0, batch=2, make_batch=uav_make_batch)
     data = tu.Data(base, tu.objective_nums(), lo, hi)
     opt = tu.make_optimizer("adam", 0.1)
@@ -352,10 +354,10 @@ def test_uav_figures_are_library_functions_of_arrays(tmp_path):
 
 
 def test_one_freeze_for_lti_and_uav_states():
-    """fpjax.closed_loop.freeze_state on an LTI LoopState (block-mode lines, an estimator with
+    """fpjax.loops.lti.freeze_state on an LTI LoopState (block-mode lines, an estimator with
     a buffer) and on the UAV's state: a stopped scenario keeps every small leaf, while its
     ring buffers and exogenous signals take the new values; a live one takes everything."""
-    from fpjax.closed_loop import UNFROZEN_FIELDS, closed_loop, freeze_state
+    from fpjax.loops.lti import UNFROZEN_FIELDS, closed_loop, freeze_state
     from fpjax.families.scalar import complete, make_params
 
     rng = np.random.default_rng(1)
@@ -374,8 +376,8 @@ def test_one_freeze_for_lti_and_uav_states():
     for kw in (dict(scheme="du", block=8), dict(scheme="proposed", estimator="gradient")):
         loop = closed_loop(n=1, m=1, dt=1e-3, capacity=600, **kw)
         states.append(jax.jit(lambda p, lp=loop: lp.init(lp.discretise(p)))(p_lti))
-    loop = uav.uav_loop("proposed", dt=DT, capacity=CAP, block=8)
-    states.append(jax.jit(lambda p: loop.init(loop.discretise(p)))(uav.uav_params()))
+    loop = uav_model.uav_loop("proposed", dt=DT, capacity=CAP, block=8)
+    states.append(jax.jit(lambda p: loop.init(loop.discretise(p)))(uav_family.uav_params()))
     freeze = jax.jit(freeze_state)  # one program per state structure, not op by op
     for s in states:
         old, new = noisy(s), noisy(s)

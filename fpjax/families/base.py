@@ -319,7 +319,20 @@ class Family:
                 cols[k] = jnp.broadcast_to(v, (S,) + v.shape[-1:]) if v.ndim == 1 else v
             else:
                 cols[k] = jnp.broadcast_to(v, (S,))
-        return jax.vmap(lambda c: self.make_params(c, dtype))(cols)
+        return self.batch_params(cols, dtype)
+
+    def batch_params(self, columns: Mapping, dtype=jnp.float64):
+        """``vmap(make_params)`` over complete knob columns (every one with the batch's leading
+        axis), as one compiled program per family, dtype and column shapes (kept on the
+        family): built op by op instead, every primitive of the discretisation's rules would be
+        compiled on its own."""
+        import jax
+
+        fns = self.__dict__.setdefault("_batch_params_fns", {})
+        key = jnp.dtype(dtype).name
+        if key not in fns:
+            fns[key] = jax.jit(jax.vmap(lambda c: self.make_params(c, dtype)))
+        return fns[key](dict(columns))
 
     def system(self, scheme: str, structure: Mapping, block: int = 0):
         raise NotImplementedError(f"plant family {self.name} defines no system")

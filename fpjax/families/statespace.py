@@ -62,10 +62,11 @@ from __future__ import annotations
 
 from typing import Mapping
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fpjax.closed_loop import Params
+from fpjax.loops.lti import Params
 from fpjax.controller import PIParams
 from fpjax.estimator import SIZED as EST_SIZED, EstimatorParams, check_bank
 from fpjax.families.base import (Family, check_reference_steps, common_structure,
@@ -233,6 +234,7 @@ def _solve(M, R):
     return _solve_small(M, R)
 
 
+@jax.jit
 def rule_gains(A, B, C, lam):
     """``(kp, ki)`` of the pole-placement rule (module docstring); ``C`` None: every state
     tracked. NaN where the rule does not apply to these numbers (an uncontrollable pair);
@@ -267,6 +269,7 @@ def rule_gains(A, B, C, lam):
     return kp, kz @ C
 
 
+@jax.jit
 def derived_reference(A, B, C, levels_y, amp_y, omega, phase_y):
     """The state reference (levels (n, L), amp (n,), phase (n,)) whose output C x_r is the
     given output reference (module docstring): one bordered solve at ω = 0 for the levels and
@@ -533,7 +536,7 @@ class StateSpaceFamily(Family):
         return make_params(fam.dims, values, dtype)
 
     def system(self, scheme: str, structure: Mapping, block: int = 0):
-        from fpjax.closed_loop import closed_loop
+        from fpjax.loops.lti import closed_loop
 
         if self.dims is None:
             raise FpjaxInputError("the statespace family needs its dimensions: use "

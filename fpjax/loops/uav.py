@@ -434,9 +434,9 @@ def uav_loop(scheme: str, *, dt: float, capacity: int, substeps: int = 1, r: int
              gain_rule: str = "binomial", resync_every: int | None = None,
              disturbance: str = "sanz", block: int = 0) -> ClosedLoop:
     """Factory (structure only) of the UAV closed loop: controller → delay line → RK4 plant,
-    as a :class:`fpjax.closed_loop.ClosedLoop` (``discretise(params)``, ``init(disc)``,
+    as a :class:`fpjax.loops.lti.ClosedLoop` (``discretise(params)``, ``init(disc)``,
     ``step(disc, state, (k, t)) -> (state, UAVStepOut)``, the one
-    :func:`fpjax.closed_loop.freeze_state`), so :func:`fpjax.simulate.simulate`,
+    :func:`fpjax.loops.lti.freeze_state`), so :func:`fpjax.simulate.simulate`,
     :func:`fpjax.simulate.simulate_batch` / :func:`fpjax.batch.simulator` and
     :mod:`fpjax.tune` run it as they run the LTI loops. The metrics follow the position
     (``track``, 3 outputs); the step is nonlinear, so σ comes from a tangent of the state.

@@ -1,13 +1,13 @@
 """Schemes: the controllers a closed loop runs, as plug-ins, and their registry.
 
 A **scheme** is a :class:`Scheme`: a structure-only factory (``build``) plus the facts the rest of
-fpjax asks for. The loop (:func:`fpjax.closed_loop.closed_loop`) owns the plant, its delay line,
+fpjax asks for. The loop (:func:`fpjax.loops.lti.closed_loop`) owns the plant, its delay line,
 the reference, an online delay estimator and the metrics; the scheme owns everything between
 the measurement and the command. Like an optax ``GradientTransformation``, ``build(spec)``
 returns a :class:`Parts` of pure functions over a params pytree:
 
 - ``discretise(params) -> coeffs``: once per scenario (matrix exponentials, gains). ``params``
-  is the loop's :class:`fpjax.closed_loop.Params`: ``params.model`` (the controller's model
+  is the loop's :class:`fpjax.loops.lti.Params`: ``params.model`` (the controller's model
   ``A``, ``B`` and delay ``h`` = ĥ), ``params.gains`` (``kp``, ``ki``, each ``(m, n)``),
   ``params.observer`` (the disturbance predictor's gains) and ``params.scheme``, the scheme's
   own pytree, built by ``Scheme.params(values, dtype)`` from its declared knobs (``()`` for a
@@ -32,7 +32,7 @@ structural settings matter); ``affine`` (its step is affine in its state and inp
 settings, :class:`~fpjax.knobs.Knob` s named ``controller.*``, declared once); and
 ``tunable`` (the knobs ``fpjax-tune`` may vary). **σ**: a loop whose scheme is affine (and that
 has no nonlinear part elsewhere: the finite-time disturbance predictor, an online estimator)
-gets its growth rate from the free response (:func:`fpjax.closed_loop.homogeneous`, every
+gets its growth rate from the free response (:func:`fpjax.loops.lti.homogeneous`, every
 exogenous signal removed) or the spectrum of its step; any other loop from the tangent of its
 step (:mod:`fpjax.stability`). State leaves named ``buf``/``ubuf`` are ring buffers (never
 frozen when a scenario diverges).

@@ -332,8 +332,8 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
     cap = fam.capacity(structure)
     sw.check_delays(dsg, cols, dt=dt, capacity=cap)
     dtype = {"float64": jnp.float64, "float32": jnp.float32}[st["dtype"]]
-    # the whole batch built eagerly (no compile of the loop) and checked like one scenario
-    params = jax.vmap(lambda c: fam.make_params(c, dtype))(cols)
+    # the whole batch built before the loop compiles, and checked like one scenario
+    params = fam.batch_params(cols, dtype)
     blocks = fam.block_lines
     block = resolve_block(
         st["block"], {k: cols[k] for k in ("plant.h", "controller.h") if k in cols}, dt=dt,
