@@ -3,7 +3,7 @@
     PYTHONPATH=. python benchmarks/xla_levers.py                # ~4 min on 2 cores
     PYTHONPATH=. python benchmarks/xla_levers.py --rounds 1 --scenarios 512 --steps 256
 
-Each configuration (a set of XLA flags, or a scheme) runs in a fresh process pinned to one
+Each configuration (a set of XLA flags, or a what-if change of the loop) runs in a fresh process pinned to one
 core (``os.sched_setaffinity``), in interleaved rounds: the proposed loop of ``bench.py`` (DC
 motor, Table II, dt = 1 ms, delays 0.2-1.5 s, sine reference, r = 1, p0 = 1, block-mode lines)
 through ``run_in_chunks`` in chunks of 256, and ``numpy_fast.py`` in passes of 4096 on the
@@ -27,11 +27,11 @@ HERE = Path(__file__).resolve().parent
 
 BASE = ("--xla_cpu_enable_concurrency_optimized_scheduler=false "
         "--xla_cpu_experimental_ynn_fusion_type=")
-CONFIGS = {  # name: extra XLA flags (on top of fpjax's own)
-    "fpjax's flags": "",
-    "new fusion emitters": "--xla_cpu_use_fusion_emitters=true",
-    "multi-output fusion": "--xla_cpu_use_multi_output_fusion=true",
-    "fast math": "--xla_cpu_enable_fast_math=true",
+CONFIGS = {  # name: (extra XLA flags on top of fpjax's own, what-if change of the loop)
+    "fpjax's flags": ("", ""),
+    "new fusion emitters": ("--xla_cpu_use_fusion_emitters=true", ""),
+    # what-if, not a result: the divergence freeze removed (a diverged scenario would go on)
+    "no freeze (what-if)": ("", "nofreeze"),
 }
 
 
@@ -94,7 +94,10 @@ def child(args) -> None:
     P = fpjax.batch.to_numpy(bench.jax_params(S))
     fs = {}
     for n in (steps, steps // 2):
-        f = fpjax.batch.simulator(bench.loop(args.scheme), n * bench.DT, stability=False)
+        loop = bench.loop(args.scheme)
+        if args.whatif == "nofreeze":
+            loop = loop._replace(freeze=lambda old, new, stop: new)
+        f = fpjax.batch.simulator(loop, n * bench.DT, stability=False)
         t0 = time.perf_counter()
         jax.block_until_ready(f(bench.jax_params(chunk)))
         out.setdefault("compile_s", time.perf_counter() - t0)
@@ -140,6 +143,7 @@ def main(argv=None) -> None:
     ap.add_argument("--configs", default=",".join(CONFIGS))
     ap.add_argument("--core", type=int, default=1)
     ap.add_argument("--child", action="store_true")
+    ap.add_argument("--whatif", default="")
     ap.add_argument("--scheme", default="proposed")
     ap.add_argument("--out", default=str(HERE / "out" / "xla_levers.json"))
     a = ap.parse_args(argv)
@@ -150,12 +154,13 @@ def main(argv=None) -> None:
     for rnd in range(a.rounds):
         for scheme in a.schemes.split(","):
             for name in names:
-                env = dict(os.environ, XLA_FLAGS=(BASE + " " + CONFIGS[name]).strip(),
+                flags, whatif = CONFIGS[name]
+                env = dict(os.environ, XLA_FLAGS=(BASE + " " + flags).strip(),
                            PYTHONPATH=str(HERE.parent), OPENBLAS_NUM_THREADS="1",
                            OMP_NUM_THREADS="1")
                 cmd = [sys.executable, __file__, "--child", "--scheme", scheme,
                        "--scenarios", str(a.scenarios), "--steps", str(a.steps),
-                       "--core", str(a.core)]
+                       "--core", str(a.core), "--whatif", whatif]
                 p = subprocess.run(cmd, env=env, capture_output=True, text=True)
                 line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
                 if not line:
