@@ -54,7 +54,7 @@ def test_expm_matches_scipy_for_every_norm(q):
     mats += [stiff, np.triu(rng.standard_normal((q, q)), 1)]
     M = np.stack(mats)
     got = np.asarray(jax.jit(jax.vmap(expm))(jnp.asarray(M)))
-    theirs = np.asarray(jax.vmap(jax.scipy.linalg.expm)(jnp.asarray(M)))
+    theirs = np.asarray(jax.jit(jax.vmap(jax.scipy.linalg.expm))(jnp.asarray(M)))
     for Mi, Gi, Ji in zip(M, got, theirs):
         ref = scipy.linalg.expm(Mi)
         size = max(1.0, np.max(np.abs(ref)))
@@ -64,8 +64,9 @@ def test_expm_matches_scipy_for_every_norm(q):
         assert err <= 1e-13 * max(1.0, np.abs(Mi).sum(0).max()), (Mi, err)
         assert err <= 10 * err_jax + 1e-15, (Mi, err, err_jax)
     # beyond 16 squarings: NaN, as JAX's expm; gradients through it are finite
-    assert np.isnan(np.asarray(expm(jnp.asarray(1e7 * np.eye(q) + 0.0)))).all()
-    g = jax.grad(lambda a: jnp.sum(expm(a * jnp.asarray(M[4]))))(1.0)
+    # (compiled: op by op, every primitive of the algorithm would be compiled on its own)
+    assert np.isnan(np.asarray(jax.jit(expm)(jnp.asarray(1e7 * np.eye(q) + 0.0)))).all()
+    g = jax.jit(jax.grad(lambda a: jnp.sum(expm(a * jnp.asarray(M[4])))))(1.0)
     assert np.isfinite(float(g))
 
 

@@ -75,6 +75,25 @@ P0_KNOB = "controller.p0"
 MAX_CAPACITY = 1 << 24
 
 
+def check_lti_structure(family, s: Mapping) -> None:
+    """The structure checks shared by the LTI families (scalar, state-space): the finite-time
+    disturbance predictor's highest order, and an online delay estimator only with the sanz
+    disturbance predictor. Errors through ``family.error``."""
+    from fpjax.observer import FT_MAX_ORDER
+
+    if s["controller.disturbance"] == "finite_time" and s["controller.r"] > FT_MAX_ORDER:
+        raise family.error(
+            f"controller.r={s['controller.r']}: controller.disturbance=finite_time "
+            f"supports r <= {FT_MAX_ORDER} (Levant's parameters cover differentiation "
+            "orders <= 5): lower controller.r")
+    if s["estimator.name"] != "none" and s["controller.disturbance"] != "sanz":
+        raise family.error(
+            f"controller.disturbance={s['controller.disturbance']} with an online delay "
+            f"estimator (estimator={s['estimator.name']}) is not supported: the time-varying "
+            "predictor carries the sanz disturbance predictor only; set "
+            "controller.disturbance=sanz or estimator=none")
+
+
 def check_reference_steps(n_levels: int, times, where: str = "") -> None:
     """A steps reference: one switching time fewer than levels, in increasing order."""
     n_tm = np.shape(times)[-1] if np.ndim(times) else 0

@@ -20,10 +20,10 @@ from fpjax.loops.lti import DelayProfile, Params, closed_loop
 from fpjax.controller import PIParams
 from fpjax.estimator import DEFAULT_CANDIDATES, DEFAULTS as EST_DEFAULTS, KINDS as EST_KINDS, \
     SIZED as EST_SIZED, EstimatorParams, check_bank
-from fpjax.families.base import Family, check_reference_steps, common_structure, \
-    controller_structure
+from fpjax.families.base import Family, check_lti_structure, check_reference_steps, \
+    common_structure, controller_structure
 from fpjax.knobs import REQUIRED, RULE, Knob, KnobTable
-from fpjax.observer import FT_MAX_ORDER, LEVANT_LAMBDA, ObserverParams
+from fpjax.observer import LEVANT_LAMBDA, ObserverParams
 from fpjax.plant import PlantParams
 from fpjax.predictor import ModelParams
 from fpjax.reference import RefParams
@@ -207,17 +207,7 @@ class ScalarFamily(Family):
 
     def check_structure(self, structure: Mapping, schemes=()) -> dict:
         s = super().check_structure(structure, schemes)
-        if s["controller.disturbance"] == "finite_time" and s["controller.r"] > FT_MAX_ORDER:
-            raise self.error(
-                f"controller.r={s['controller.r']}: controller.disturbance=finite_time "
-                f"supports r <= {FT_MAX_ORDER} (Levant's parameters cover differentiation "
-                "orders <= 5): lower controller.r")
-        if s["estimator.name"] != "none" and s["controller.disturbance"] != "sanz":
-            raise self.error(
-                f"controller.disturbance={s['controller.disturbance']} with an online delay "
-                f"estimator (estimator={s['estimator.name']}) is not supported: the time-varying "
-                "predictor carries the sanz disturbance predictor only; set "
-                "controller.disturbance=sanz or estimator=none")
+        check_lti_structure(self, s)
         return s
 
     def check_values(self, values: Mapping, structure: Mapping, where: str = "") -> None:

@@ -69,10 +69,10 @@ import numpy as np
 from fpjax.loops.lti import Params
 from fpjax.controller import PIParams
 from fpjax.estimator import SIZED as EST_SIZED, EstimatorParams, check_bank
-from fpjax.families.base import (Family, check_reference_steps, common_structure,
-                                 controller_structure)
+from fpjax.families.base import (Family, check_lti_structure, check_reference_steps,
+                                 common_structure, controller_structure)
 from fpjax.knobs import REQUIRED, RULE, Knob, KnobTable
-from fpjax.observer import FT_MAX_ORDER, LEVANT_LAMBDA, ObserverParams
+from fpjax.observer import LEVANT_LAMBDA, ObserverParams
 from fpjax.plant import PlantParams
 from fpjax.predictor import ModelParams
 from fpjax.reference import RefParams
@@ -441,16 +441,7 @@ class StateSpaceFamily(Family):
 
     def check_structure(self, structure: Mapping, schemes=()) -> dict:
         s = super().check_structure(structure, schemes)
-        if s["controller.disturbance"] == "finite_time" and s["controller.r"] > FT_MAX_ORDER:
-            raise self.error(
-                f"controller.r={s['controller.r']}: controller.disturbance=finite_time "
-                f"supports r <= {FT_MAX_ORDER}: lower controller.r")
-        if s["estimator.name"] != "none" and s["controller.disturbance"] != "sanz":
-            raise self.error(
-                f"controller.disturbance={s['controller.disturbance']} with an online delay "
-                f"estimator (estimator={s['estimator.name']}) is not supported: the time-varying "
-                "predictor carries the sanz disturbance predictor only; set "
-                "controller.disturbance=sanz or estimator=none")
+        check_lti_structure(self, s)
         return s
 
     def check_values(self, values: Mapping, structure: Mapping, where: str = "") -> None:
