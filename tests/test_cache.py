@@ -86,6 +86,7 @@ def restore_cache():
     cache.configure()
 
 
+@pytest.mark.slow
 def test_second_identical_fpjax_sim_in_a_fresh_process_compiles_nothing_it_wrote(tmp_path):
     root = tmp_path / "cache"
     argv = ["controller=pi", "T=2", "plots=false", "record_every=0",
@@ -107,6 +108,7 @@ def test_second_identical_fpjax_sim_in_a_fresh_process_compiles_nothing_it_wrote
     assert second["written"] == 0 and _files(first["dir"]) == entries
 
 
+@pytest.mark.slow
 def test_a_different_fpjax_version_never_reads_another_versions_entries(tmp_path):
     root = tmp_path / "cache"
     a = _drive(tmp_path, root, "--version", "0.1.0", threshold=0)

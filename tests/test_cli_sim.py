@@ -122,6 +122,7 @@ def test_execute_writes_metrics_and_trajectory(tmp_path):
     assert len(entries) == 3
 
 
+@pytest.mark.slow
 def test_cli_entry_point_runs_and_reports_errors(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = tmp_path / "run"

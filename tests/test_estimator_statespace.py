@@ -107,6 +107,7 @@ def test_bad_settings_are_refused_before_compiling(over, structure, match):
         FAM.make("proposed", _values(**over), **_structure(**structure))
 
 
+@pytest.mark.slow
 def test_cli_servo_with_the_bank(tmp_path):
     """fpjax-sim plant=servo estimator=bank: the same run from the config (the servo's own
     config, the bank's config group), ĥ at the true delay at the end."""

@@ -122,6 +122,7 @@ DCMOTOR = {"plant.a": -0.9090909090909091, "plant.b": 812.7272727272727, "plant.
            "reference.levels": [700.0], "reference.amp": 100.0, "reference.omega": 0.3}
 
 
+@pytest.mark.slow
 def test_python_runner_and_fpjax_sim_write_the_same_results(tmp_path):
     """fpjax-sim's config and an ExperimentSpec written by hand give the same metrics.json
     (but the wall times) and trajectory.npz (the loop of test_cli_sim's compare, reused)."""

@@ -54,6 +54,7 @@ def _report_cli(capsys, *argv):
     return rc, capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_delay_margin_sweep_agrees_with_analysis(tmp_path):
     """fpjax-sweep on the pi scheme (P only, exact model, no disturbance): stable below the
     analytic delay margin, divergent above it; the report overlays the same curve."""

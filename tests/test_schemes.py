@@ -158,6 +158,7 @@ def test_bad_schemes_are_refused_naming_the_setting(my_lab, tmp_path):
         plan(_cli_cfg("controller._target_=my_lab.schemes.my_predictor", "plant=uav"))
 
 
+@pytest.mark.slow
 def test_readme_scheme_is_tuned_from_the_cli_on_its_own_knob(my_lab, tmp_path):
     """fpjax-tune on the README's scheme by `_target_`, its declared knob among the tuned ones:
     the knob moves, the tuned file holds it, the loss history is finite."""

@@ -198,6 +198,7 @@ def test_growth_rate_gradient_matches_finite_differences():
     assert np.isfinite(float(term)) and float(term) != 0.0
 
 
+@pytest.mark.slow
 def test_analysis_window_measures_what_the_whole_run_measures():
     """The twin runs over the analysis window only (the fit window and a transient of T/4, at
     least 4 delays, before it); started at t = 0 instead (a loop whose buffers hold longer delays: the window

@@ -177,6 +177,7 @@ time.sleep(float(sys.argv[3]))  # then dies holding chunk 7 without writing it
 """
 
 
+@pytest.mark.slow
 def test_processes_at_once_compute_every_chunk_once(tmp_path):
     """Part 0/2, part 1/2 and a second copy of part 0/2 start together (12 chunks, stealing on);
     a fourth process claims chunk 7 and dies without writing it. Every chunk is computed by
@@ -368,6 +369,7 @@ def _wait_for(path, proc, limit=240):
         time.sleep(0.005)
 
 
+@pytest.mark.slow
 def test_two_different_sweeps_into_one_directory(finished, tmp_path):
     """The second is refused with a clear message, the first one's results stay its own."""
     d = tmp_path / "d"

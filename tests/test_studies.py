@@ -47,6 +47,7 @@ def _cli_cfg(*extra):
         return compose("sweep", overrides=[*CLI, *extra])
 
 
+@pytest.mark.slow
 def test_python_study_gives_the_cli_rows_bitwise(tmp_path):
     """The CLI in chunks of 3, Python in chunks of 5: the same rows, bit for bit."""
     from fpjax.cli.sweep import execute

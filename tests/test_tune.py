@@ -102,6 +102,7 @@ def test_gradient_matches_central_differences(proposed, mode):
         assert rel < 1e-5, (knob, g, fd)
 
 
+@pytest.mark.slow
 def test_step_compiles_once_and_reduces_loss(proposed):
     tn, data = proposed
     st = tn.init()
