@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
 import bench  # noqa: E402  (first: XLA and BLAS flags)
+import xla_levers  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -44,22 +44,10 @@ def params(S, dtype):
 
 def kernels(f, P, trip=None, args=()):
     """Instructions of the compiled step: the body of the while loop over a block's steps
-    (known trip count ``trip``, the block length), counted by opcode."""
-    txt = f.lower(P, *args).compile().as_text()
-    trip = trip or bench.BLOCK
-    m = re.search(r"while\([^\n]*?body=(%[\w.\-]+)[^\n]*?\"known_trip_count\":\{\"n\":\""
-                  + str(trip) + r"\"\}", txt)
-    if not m:
-        return {}
-    start = txt.index("\n" + m.group(1) + " ")
-    comp = txt[start:txt.index("\n}\n", start)]
-    ops = {}
-    for ln in comp.splitlines()[1:]:
-        mm = re.match(r"\s*(ROOT )?%[\w.\-]+ = .*? ([a-z\-]+)\(", ln)
-        if mm:
-            ops[mm.group(2)] = ops.get(mm.group(2), 0) + 1
-    trivial = ("get-tuple-element", "constant", "parameter", "tuple", "bitcast")
-    return dict(ops=ops, kernels=sum(v for k, v in ops.items() if k not in trivial))
+    (known trip count ``trip``, the block length), counted by opcode
+    (:func:`xla_levers.step_profile`)."""
+    prof = xla_levers.step_profile(f.lower(P, *args).compile().as_text(), trip or bench.BLOCK)
+    return {k: prof[k] for k in ("ops", "kernels")} if prof else {}
 
 
 def main(argv=None):

@@ -35,9 +35,17 @@ CONFIGS = {  # name: (extra XLA flags on top of fpjax's own, what-if change of t
 }
 
 
+_INSTR = re.compile(r"\s*(ROOT )?%[\w.\-]+ = (.*?) ([a-z\-]+)\(")  # name = shape opcode(
+TRIVIAL = ("get-tuple-element", "constant", "parameter", "tuple", "bitcast")
+MOVEMENT = ("slice", "dynamic-slice", "dynamic-update-slice", "concatenate", "broadcast",
+            "reshape", "transpose", "copy", "iota", "pad", "gather", "scatter")
+
+
 def step_profile(txt: str, trip: int) -> dict:
-    """Kernels (top-level instructions) of the while body with known trip count ``trip`` and
-    the element operations inside its fusions, from compiled HLO text."""
+    """The while body with known trip count ``trip`` in compiled HLO text: every instruction by
+    opcode (``ops``), its kernels (the non-trivial ones: ``kernels``, ``by_opcode``, their
+    ``shapes``) and the element operations inside its fusions (``element_ops``, data movement
+    left out, and ``element_by_opcode``). Empty where no such loop is found."""
     m = re.search(r"while\([^\n]*?body=(%[\w.\-]+)[^\n]*?\"known_trip_count\":\{\"n\":\""
                   + str(trip) + r"\"\}", txt)
     if not m:
@@ -47,35 +55,33 @@ def step_profile(txt: str, trip: int) -> dict:
         head = re.match(r"(?:ENTRY )?(%[\w.\-]+) ", block)
         if head:
             comps[head.group(1)] = block
-    trivial = ("get-tuple-element", "constant", "parameter", "tuple", "bitcast")
 
-    def ops_of(name, seen=()):
-        ops = {}
+    def instructions(name):
         for ln in comps.get(name, "").splitlines()[1:]:
-            mm = re.match(r"\s*(ROOT )?%[\w.\-]+ = (\S+) ([a-z\-]+)\(", ln)
-            if not mm or mm.group(3) in trivial:
+            mm = _INSTR.match(ln)
+            if mm:
+                yield ln, mm.group(2), mm.group(3)
+
+    def element_ops(name):
+        ops = {}
+        for ln, _, op in instructions(name):
+            if op in TRIVIAL:
                 continue
-            op = mm.group(3)
-            if op == "fusion":
-                called = re.search(r"calls=(%[\w.\-]+)", ln).group(1)
-                for k, v in ops_of(called).items():
-                    ops[k] = ops.get(k, 0) + v
-            else:
-                ops[op] = ops.get(op, 0) + 1
+            inner = (element_ops(re.search(r"calls=(%[\w.\-]+)", ln).group(1))
+                     if op == "fusion" else {op: 1})
+            for k, v in inner.items():
+                ops[k] = ops.get(k, 0) + v
         return ops
 
-    body = comps[m.group(1)]
-    kernels, shapes = {}, []
-    for ln in body.splitlines()[1:]:
-        mm = re.match(r"\s*(ROOT )?%[\w.\-]+ = (\S+) ([a-z\-]+)\(", ln)
-        if mm and mm.group(3) not in trivial:
-            kernels[mm.group(3)] = kernels.get(mm.group(3), 0) + 1
-            shapes.append(mm.group(2))
-    elem = ops_of(m.group(1))
-    movement = ("slice", "dynamic-slice", "dynamic-update-slice", "concatenate", "broadcast",
-                "reshape", "transpose", "copy", "iota", "pad", "gather", "scatter")
-    return dict(kernels=sum(kernels.values()), by_opcode=kernels, shapes=shapes,
-                element_ops=sum(v for k, v in elem.items() if k not in movement),
+    ops, kernels, shapes = {}, {}, []
+    for _, shape, op in instructions(m.group(1)):
+        ops[op] = ops.get(op, 0) + 1
+        if op not in TRIVIAL:
+            kernels[op] = kernels.get(op, 0) + 1
+            shapes.append(shape)
+    elem = element_ops(m.group(1))
+    return dict(ops=ops, kernels=sum(kernels.values()), by_opcode=kernels, shapes=shapes,
+                element_ops=sum(v for k, v in elem.items() if k not in MOVEMENT),
                 element_by_opcode=elem)
 
 

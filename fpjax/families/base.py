@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from typing import Mapping
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -323,8 +324,6 @@ class Family:
         """Batched params from knob columns, then ``vmap(make_params)``: a scalar knob as an
         ``(S,)`` array or a scalar (broadcast), a vector knob as ``(S, L)`` or ``(L,)``
         (broadcast); seeds as ``uint32``, every other column as ``dtype``."""
-        import jax
-
         kinds = {k.name: k.kind for k in self.table}
         S = 1
         for k, v in columns.items():
@@ -345,8 +344,6 @@ class Family:
         axis), as one compiled program per family, dtype and column shapes (kept on the
         family): built op by op instead, every primitive of the discretisation's rules would be
         compiled on its own."""
-        import jax
-
         fns = self.__dict__.setdefault("_batch_params_fns", {})
         key = jnp.dtype(dtype).name
         if key not in fns:
