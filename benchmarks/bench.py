@@ -3,6 +3,7 @@
     PYTHONPATH=. python benchmarks/bench.py            # full run, ~10 min on 2 cores
     PYTHONPATH=. python benchmarks/bench.py --quick    # smoke run, small sizes (figures not kept)
     PYTHONPATH=. python benchmarks/bench.py --baselines          # the baselines table alone
+    PYTHONPATH=. python benchmarks/bench.py --render --section Baselines   # one section
     PYTHONPATH=. python benchmarks/bench.py --baselines --steps 200 --no-record   # a check
 
 In one process and one run it measures scenario-steps per second of every controller on the
@@ -969,6 +970,42 @@ def write_results_md(text, path):
     path.write_text(text.rstrip() + "\n\n" + "\n".join(keep))
 
 
+def _sections(text):
+    """``[(title, body)]`` of a markdown text split at its ``## `` headings (the part before the
+    first heading has the title ``""``)."""
+    parts = ("\n" + text).split("\n## ")
+    out = [("", parts[0].lstrip("\n"))]
+    for part in parts[1:]:
+        out.append((part.split("\n", 1)[0].strip(), "## " + part))
+    return out
+
+
+def write_section(text, path):
+    """Replace the one ``## `` section of RESULTS.md whose title starts like ``text``'s own
+    heading with ``text``, every other section verbatim (appended if it has none)."""
+    title = text.lstrip().split("\n", 1)[0].removeprefix("## ").strip()
+    old = _sections(path.read_text()) if path.exists() else [("", "")]
+    new, done = [], False
+    for t, body in old:
+        if t and not done and t.startswith(title):
+            new.append(text.rstrip() + "\n")
+            done = True
+        else:
+            new.append(body.rstrip() + "\n")
+    if not done:
+        new.append(text.rstrip() + "\n")
+    path.write_text("\n".join(b for b in new if b.strip()))
+
+
+def rendered_section(res, limits, title):
+    """The ``## title`` section of :func:`report`'s text (a ``ValueError`` if it has none)."""
+    for t, body in _sections(report(res, limits)):
+        if t and t.startswith(title):
+            return body
+    names = ", ".join(t for t, _ in _sections(report(res, limits)) if t)
+    raise ValueError(f"--section {title!r}: bench.py writes no such section; it writes {names}")
+
+
 def report(res, limits):
     """RESULTS.md's text: the rendered figures, then the hand-kept ``limits`` file."""
     text = render(res)
@@ -995,7 +1032,8 @@ if __name__ == "__main__":
                          "(the full 10^5 x 10^5 run) and re-render RESULTS.md")
     ap.add_argument("--baselines", action="store_true",
                     help="measure the baselines table alone (a few minutes); stored in "
-                         "results.json and RESULTS.md unless --no-record")
+                         "results.json and RESULTS.md's Baselines section (no other) unless "
+                         "--no-record")
     ap.add_argument("--steps", type=int, default=2000, help="with --baselines: horizon")
     ap.add_argument("--rounds", type=int, default=1, help="with --baselines: interleaved rounds")
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 10_000, 100_000],
@@ -1005,9 +1043,17 @@ if __name__ == "__main__":
                     help="with --baselines: print the table, write nothing")
     ap.add_argument("--render", action="store_true",
                     help="rewrite RESULTS.md from results.json (no measurement)")
+    ap.add_argument("--section", default="",
+                    help="with --render: rewrite only the section of this title (e.g. "
+                         "Baselines), every other section verbatim")
     a = ap.parse_args()
     prev = HERE / "results.json"
-    if a.render:
+    if a.section and not a.render:
+        ap.error("--section goes with --render (--baselines rewrites only its own section)")
+    if a.render and a.section:
+        write_section(rendered_section(json.loads(prev.read_text()), a.limits, a.section),
+                      HERE / "RESULTS.md")
+    elif a.render:
         write_results_md(report(json.loads(prev.read_text()), a.limits), HERE / "RESULTS.md")
     elif a.baselines:
         b = baselines(tuple(a.sizes), a.steps, a.rounds, note=a.note)
@@ -1017,7 +1063,10 @@ if __name__ == "__main__":
             res = json.loads(prev.read_text()) if prev.exists() else {
                 "machine": b["machine"], "total_s": b["total_s"]}
             res["baselines"] = b
-            save(res, a.limits)
+            # results.json gets the table; RESULTS.md only its Baselines section (the sections
+            # measured by hand since the last full run stay as they are)
+            (HERE / "results.json").write_text(json.dumps(res, indent=1, default=float))
+            write_section(render_baselines(b), HERE / "RESULTS.md")
     elif a.memory:
         out = memory_probe(*a.memory)
         print(json.dumps(out))

@@ -25,6 +25,13 @@ if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ.get("XLA_F
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                                + " --xla_cpu_enable_concurrency_optimized_scheduler=false").strip()
 
+if "xla_cpu_parallel_codegen_split_count" not in os.environ.get("XLA_FLAGS", ""):
+    # the suite keeps every core busy with its own workers: XLA's parallel code generation
+    # (splitting each program's LLVM module across threads) then only adds work; one part per
+    # program gives the same machine code's results bit for bit, with less CPU time in all
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_cpu_parallel_codegen_split_count=1").strip()
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

@@ -113,3 +113,26 @@ def test_fused_jax_loop_matches_the_oracle():
     for packed in (False, True):
         got = fs.run(nbl.prepare(T, DT, **kw), chunk=4, packed=packed)
         _agree(got, want, f"fused/packed={packed}")
+
+
+def test_bench_rewrites_one_section_and_keeps_the_others_verbatim(tmp_path):
+    """bench.py --baselines (and --render --section) replace one ``## `` section of RESULTS.md;
+    the hand-measured sections around it stay byte for byte."""
+    bench = _load("bench")
+    path = tmp_path / "RESULTS.md"
+    head = "# fpjax benchmarks\n\nintro line\n"
+    keep1 = "## Machine\n\n- CPU: x\n"
+    keep2 = "## Compile time\n\nhand-measured | 1.2 s\n\n| a | b |\n|---|---|\n"
+    path.write_text(head + "\n" + keep1 + "\n## Baselines\n\nold table\n\n" + keep2)
+    bench.write_section("## Baselines\n\nnew table\n", path)
+    text = path.read_text()
+    assert "new table" in text and "old table" not in text
+    assert text.startswith(head) and keep1 in text and keep2 in text
+    assert text.index("## Machine") < text.index("## Baselines") < text.index("## Compile")
+    bench.write_section("## Sweeps\n\nappended\n", path)  # a section it lacks goes at the end
+    assert path.read_text().rstrip().endswith("appended") and keep2 in path.read_text()
+    res = __import__("json").loads((BENCH / "results.json").read_text())
+    base = bench.rendered_section(res, tmp_path / "none.md", "Baselines")
+    assert base.startswith("## Baselines") and "## " not in base[3:]
+    with pytest.raises(ValueError, match="no such section"):
+        bench.rendered_section(res, tmp_path / "none.md", "Nonexistent")
