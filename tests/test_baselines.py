@@ -131,6 +131,11 @@ def test_bench_rewrites_one_section_and_keeps_the_others_verbatim(tmp_path):
     assert text.index("## Machine") < text.index("## Baselines") < text.index("## Compile")
     bench.write_section("## Sweeps\n\nappended\n", path)  # a section it lacks goes at the end
     assert path.read_text().rstrip().endswith("appended") and keep2 in path.read_text()
+    real = tmp_path / "real.md"  # the repository's RESULTS.md, its own section written back
+    real.write_text((BENCH / "RESULTS.md").read_text())
+    own = [body for t, body in bench._sections(real.read_text()) if t.startswith("Baselines")]
+    bench.write_section(own[0], real)
+    assert real.read_text() == (BENCH / "RESULTS.md").read_text()
     res = __import__("json").loads((BENCH / "results.json").read_text())
     base = bench.rendered_section(res, tmp_path / "none.md", "Baselines")
     assert base.startswith("## Baselines") and "## " not in base[3:]
