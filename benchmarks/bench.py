@@ -999,10 +999,11 @@ def write_section(text, path):
 
 def rendered_section(res, limits, title):
     """The ``## title`` section of :func:`report`'s text (a ``ValueError`` if it has none)."""
-    for t, body in _sections(report(res, limits)):
-        if t and t.startswith(title):
+    sections = [(t, body) for t, body in _sections(report(res, limits)) if t]
+    for t, body in sections:
+        if t.startswith(title):
             return body
-    names = ", ".join(t for t, _ in _sections(report(res, limits)) if t)
+    names = ", ".join(t for t, _ in sections)
     raise ValueError(f"--section {title!r}: bench.py writes no such section; it writes {names}")
 
 
