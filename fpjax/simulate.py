@@ -21,6 +21,7 @@ from jax import lax
 
 from fpjax import stability as stab
 from fpjax.loops.lti import ClosedLoop, Params
+from fpjax.types import pooled_expm
 
 METRIC_NAMES = ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae", "ise", "diverged",
                 "t_diverge", "growth_rate", "growth_freq", "growth_tol", "verdict", "growth_note")
@@ -262,7 +263,7 @@ def _run(system, params, T: float, *, record_every: int = 0, checkpoint_every: i
     state at the window's start, never frozen, renormalised, no metrics)."""
     dt = system.dt
     steps = n_steps(T, dt)
-    disc = system.discretise(params)
+    disc = pooled_expm(system.discretise)(params)
     state0 = system.init(disc)
     dtype = params.plant.x0.dtype
     t_tail = (1.0 - params.tail_fraction) * steps * dt
@@ -487,7 +488,7 @@ def _run(system, params, T: float, *, record_every: int = 0, checkpoint_every: i
             carry, tr = plain(carry, K0, steps, True)
             # the free twin: the scenario's state at the window's start with its states
             # perturbed, on homogeneous params (no reference, disturbance, offsets)
-            disc_h = system.discretise(system.homogeneous(params))
+            disc_h = pooled_expm(system.discretise)(system.homogeneous(params))
             twin = runner(disc_h, acc=False, pg=pg)
             start = stab.perturbed(at_K0)
             # a leaf the loop never updates is no mode of it: held at 0 in the twin
@@ -532,7 +533,7 @@ def _rotation(system, params, K: int, k0: int, D: int):
     """``(template, apply, sample)`` of :func:`rotation_map`: ``apply(v) -> (M v, x samples)``
     over the ``K`` steps from ``k0`` on the flat state, and ``advance(state, count)``."""
     dt = system.dt
-    disc = system.discretise(system.homogeneous(params))
+    disc = pooled_expm(system.discretise)(system.homogeneous(params))
     template = system.init(disc)
     dtype = params.plant.x0.dtype
     sel = stab.state_leaves(template)

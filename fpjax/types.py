@@ -1,8 +1,13 @@
-"""Small shared helpers: dtype casting of params pytrees and matrix-exponential blocks."""
+"""Small shared helpers: dtype casting of params pytrees, matrix-exponential blocks, and one
+batched exponential for a whole discretisation (:func:`pooled_expm`)."""
 from __future__ import annotations
+
+import functools
+import threading
 
 import jax
 import jax.numpy as jnp
+from jax.extend.core import Var
 
 
 def cast(tree, dtype):
@@ -91,6 +96,125 @@ def expm(M, max_squarings: int = 16):
     return jnp.where(n_sq > max_squarings, jnp.nan, R)
 
 
+# -- one batched exponential for a whole discretisation ------------------------------------
+#
+# A loop's discretisation asks for a handful of small exponentials (the plant's, the
+# predictor's, the observer's, each at a few horizons). Compiled one by one, each is a
+# program of its own (about 25 kernels on XLA CPU). ``pooled_expm(fn)`` traces ``fn`` first
+# with a recorder: :func:`expm_phi`, :func:`expm_phis` and :func:`expm_foh` keep the matrix
+# they are asked to exponentiate and answer zeros (that pass's outputs are discarded: dead
+# code, which XLA removes). Every recorded matrix is padded with zeros to the largest size
+# and all of them go through ONE ``vmap``ped :func:`expm`; ``fn`` is traced again and each
+# call gets its block of the result. ``exp([[M, 0], [0, 0]]) = [[exp(M), 0], [0, I]]``, and
+# the padding only adds exact zeros to each product, norm and elimination step, so the
+# numbers are bit for bit those of the separate calls (tested on the built-in loops). Where
+# an exponential's argument depends on an earlier exponential's result, the recorder's zeros
+# would have been exponentiated: that is found beforehand from ``fn``'s jaxpr (one more
+# abstract trace) and ``fn`` then runs unpooled.
+
+_POOLS = threading.local()
+
+
+def _active_pool():
+    stack = getattr(_POOLS, "stack", None)
+    return stack[-1] if stack else None
+
+
+class _Pool:
+    """Recorder (``results is None``: answers zeros) or replayer (answers the ``i``-th
+    result to the ``i``-th request); both keep every request in ``requests``."""
+
+    def __init__(self, results=None):
+        self.requests, self.results = [], results
+
+    def request(self, Ms):
+        """``expm`` of each of the ``(b, k, k)`` matrices ``Ms``."""
+        i = len(self.requests)
+        self.requests.append(Ms)
+        if self.results is None:
+            return jnp.zeros_like(Ms)
+        if i >= len(self.results) or self.results[i].shape != Ms.shape:
+            raise RuntimeError("pooled_expm: the function asked for other exponentials on "
+                               "its second trace (it must be deterministic at trace time)")
+        return self.results[i]
+
+    def __enter__(self):
+        if not hasattr(_POOLS, "stack"):
+            _POOLS.stack = []
+        _POOLS.stack.append(self)
+        return self
+
+    def __exit__(self, *exc):
+        _POOLS.stack.pop()
+
+
+def _chained(fn, args, kwargs, requests) -> bool:
+    """Whether an exponential's argument in ``fn`` depends on an earlier one's result: from
+    the jaxpr of ``fn`` with the results as inputs (an equation that reads a result taints
+    all its outputs: conservative). Unanalysable counts as chained."""
+    leaves, tdef = jax.tree_util.tree_flatten((args, kwargs))
+    is_arr = [isinstance(x, (jax.Array, jax.core.Tracer)) or hasattr(x, "__array__")
+              for x in leaves]
+    avals = [jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x))
+             for x, a in zip(leaves, is_arr) if a]
+
+    def probe(arr_leaves, results):
+        it = iter(arr_leaves)
+        a_, k_ = jax.tree_util.tree_unflatten(tdef, [next(it) if a else x
+                                                     for x, a in zip(leaves, is_arr)])
+        with _Pool(list(results)) as rep:
+            fn(*a_, **k_)
+        return rep.requests
+
+    try:
+        jaxpr = jax.make_jaxpr(probe)(avals, [jax.ShapeDtypeStruct(r.shape, r.dtype)
+                                              for r in requests]).jaxpr
+    except Exception:  # noqa: BLE001 - cannot be analysed: run unpooled
+        return True
+    tainted = set(jaxpr.invars[len(avals):])
+    for eqn in jaxpr.eqns:
+        if any(isinstance(v, Var) and v in tainted for v in eqn.invars):
+            tainted.update(eqn.outvars)
+    return any(isinstance(v, Var) and v in tainted for v in jaxpr.outvars)
+
+
+def _pad(M, K: int):
+    k = M.shape[-1]
+    return jnp.pad(M, ((0, 0), (0, K - k), (0, K - k)))
+
+
+def pooled_expm(fn):
+    """``fn`` with all the exponentials it asks of :func:`expm_phi`, :func:`expm_phis` and
+    :func:`expm_foh` computed as one batched :func:`expm` (per dtype): the same numbers bit
+    for bit, one exponential's program compiled instead of one per call. ``fn`` must be
+    deterministic at trace time (it is traced up to three times); where one exponential's
+    argument depends on another's result it runs as it is."""
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with _Pool() as rec:
+            fn(*args, **kwargs)
+        reqs = rec.requests
+        if len(reqs) < 2 or _chained(fn, args, kwargs, reqs):
+            return fn(*args, **kwargs)
+        results = [None] * len(reqs)
+        by_dtype: dict = {}
+        for i, r in enumerate(reqs):
+            by_dtype.setdefault(jnp.result_type(r), []).append(i)
+        for idx in by_dtype.values():
+            K = max(reqs[i].shape[-1] for i in idx)
+            E = jax.vmap(expm)(jnp.concatenate([_pad(reqs[i], K) for i in idx]))
+            o = 0
+            for i in idx:
+                b, k = reqs[i].shape[0], reqs[i].shape[-1]
+                results[i] = E[o:o + b, :k, :k]
+                o += b
+        with _Pool(results):
+            return fn(*args, **kwargs)
+
+    return run
+
+
 def expm_phi(A, s):
     """``(e^{A s}, ∫_0^s e^{A τ} dτ)`` from one ``expm([[A, I], [0, 0]] s)`` (top-right block).
 
@@ -100,7 +224,8 @@ def expm_phi(A, s):
     n = A.shape[0]
     M = jnp.zeros((2 * n, 2 * n), A.dtype)
     M = M.at[:n, :n].set(A).at[:n, n:].set(jnp.eye(n, dtype=A.dtype))
-    E = expm(M * s)
+    pool = _active_pool()
+    E = expm(M * s) if pool is None else pool.request((M * s)[None])[0]
     return E[:n, :n], E[:n, n:]
 
 
@@ -112,7 +237,11 @@ def expm_phis(A, ss):
     M = jnp.zeros((2 * n, 2 * n), A.dtype)
     M = M.at[:n, :n].set(A).at[:n, n:].set(jnp.eye(n, dtype=A.dtype))
     s = jnp.stack([jnp.asarray(v, A.dtype) for v in ss])
-    E = jax.vmap(lambda v: expm(M * v))(s)
+    pool = _active_pool()
+    if pool is None:
+        E = jax.vmap(lambda v: expm(M * v))(s)
+    else:
+        E = pool.request(M[None] * s[:, None, None])
     return tuple((E[i, :n, :n], E[i, :n, n:]) for i in range(len(ss)))
 
 
@@ -126,7 +255,8 @@ def expm_foh(M, s):
     eye = jnp.eye(q, dtype=M.dtype)
     big = jnp.zeros((3 * q, 3 * q), M.dtype)
     big = big.at[:q, :q].set(M * s).at[:q, q:2 * q].set(eye * s).at[q:2 * q, 2 * q:].set(eye)
-    E = expm(big)
+    pool = _active_pool()
+    E = expm(big) if pool is None else pool.request(big[None])[0]
     return E[:q, :q], E[:q, q:2 * q], E[:q, 2 * q:]
 
 

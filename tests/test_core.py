@@ -356,3 +356,63 @@ def test_varying_delay_path_reduces_to_constant_and_is_reproducible():
     assert 0.45 <= h.min() < h.max() <= 0.75 and np.std(np.diff(h)) > 1e-3
     pk = _motor(h=0.6, delay_profile=(0.1, 2.0, 0.0, 0.05, (0, 4)))
     assert not np.array_equal(np.asarray(run_v(pk).h), h)
+
+
+def _squaring_loops(jaxpr) -> int:
+    """How many matrix exponentials a jaxpr evaluates: :func:`fpjax.types.expm`'s squaring
+    scan (length 16) counted, nested jaxprs included."""
+    from jax.extend.core import jaxprs_in_params
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += eqn.primitive.name == "scan" and eqn.params.get("length") == 16
+        n += sum(_squaring_loops(j) for j in jaxprs_in_params(eqn.params))
+    return n
+
+
+@pytest.mark.parametrize("scheme,kw", [("pi", {}), ("du", {}), ("proposed", {}),
+                                       ("proposed", {"disturbance": "finite_time"}),
+                                       ("proposed", {"estimator": "gradient"})])
+def test_pooled_exponentials_equal_the_separate_ones_bitwise(scheme, kw):
+    """A loop's discretisation with all its exponentials as one batched ``expm``
+    (:func:`fpjax.types.pooled_expm`, how :func:`fpjax.simulate.simulate` discretises): one
+    exponential in the program instead of one per component, and every coefficient bit for bit
+    the same (matrices of different sizes padded to one), also under ``vmap``."""
+    from fpjax.types import pooled_expm
+    loop = fpjax.closed_loop(scheme, n=1, m=1, dt=0.01, capacity=160, r=2, **kw)
+    p = dcmotor_params(h=0.47, h_model=0.55, p0=1.0)
+    plain, pooled = loop.discretise, pooled_expm(loop.discretise)
+    assert _squaring_loops(jax.make_jaxpr(plain)(p).jaxpr) >= 2
+    assert _squaring_loops(jax.make_jaxpr(pooled)(p).jaxpr) == 1
+    P = stack([p, dcmotor_params(h=1.23, h_model=1.0, p0=2.0)])
+    for f, args in ((jax.jit, p), (lambda g: jax.jit(jax.vmap(g)), P)):
+        want = jax.tree_util.tree_leaves(f(plain)(args))
+        got = jax.tree_util.tree_leaves(f(pooled)(args))
+        assert len(got) == len(want)
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+
+
+def test_pooled_exponentials_leave_a_chained_discretisation_as_it_is():
+    """Where one exponential's argument depends on another's result, pooling would feed it a
+    placeholder: it is found from the jaxpr and the function runs unpooled (same numbers)."""
+    from fpjax.types import expm_phi, expm_phis, pooled_expm
+
+    def chained(A):
+        (E, G), (E2, _) = expm_phis(A, (0.1, 0.3))
+        F, _ = expm_phi(E @ A, 0.2)  # depends on the first result
+        return F + E2, G
+
+    def independent(A):
+        (E, G), (E2, _) = expm_phis(A, (0.1, 0.3))
+        F, _ = expm_phi(2.0 * A, 0.2)
+        return E @ F + E2, G
+
+    A = jnp.asarray([[0.0, 1.0], [-2.0, -0.5]])
+    assert _squaring_loops(jax.make_jaxpr(pooled_expm(chained))(A).jaxpr) == 2
+    assert _squaring_loops(jax.make_jaxpr(pooled_expm(independent))(A).jaxpr) == 1
+    for fn in (chained, independent):
+        for g, w in zip(jax.jit(pooled_expm(fn))(A), jax.jit(fn)(A)):
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    ref = scipy.linalg.expm(scipy.linalg.expm(0.1 * np.asarray(A)) @ np.asarray(A) * 0.2)
+    F = np.asarray(jax.jit(pooled_expm(chained))(A)[0]) - scipy.linalg.expm(0.3 * np.asarray(A))
+    np.testing.assert_allclose(F, ref, rtol=1e-12, atol=1e-14)
