@@ -379,11 +379,12 @@ def test_pooled_exponentials_equal_the_separate_ones_bitwise(scheme, kw):
     the same (matrices of different sizes padded to one), also under ``vmap``."""
     from fpjax.types import pooled_expm
     loop = fpjax.closed_loop(scheme, n=1, m=1, dt=0.01, capacity=160, r=2, **kw)
-    p = dcmotor_params(h=0.47, h_model=0.55, p0=1.0)
+    est = {} if "estimator" in kw else None
+    p = dcmotor_params(h=0.47, h_model=0.55, p0=1.0, estimator=est)
     plain, pooled = loop.discretise, pooled_expm(loop.discretise)
     assert _squaring_loops(jax.make_jaxpr(plain)(p).jaxpr) >= 2
     assert _squaring_loops(jax.make_jaxpr(pooled)(p).jaxpr) == 1
-    P = stack([p, dcmotor_params(h=1.23, h_model=1.0, p0=2.0)])
+    P = stack([p, dcmotor_params(h=1.23, h_model=1.0, p0=2.0, estimator=est)])
     for f, args in ((jax.jit, p), (lambda g: jax.jit(jax.vmap(g)), P)):
         want = jax.tree_util.tree_leaves(f(plain)(args))
         got = jax.tree_util.tree_leaves(f(pooled)(args))
