@@ -105,10 +105,13 @@ def expm(M, max_squarings: int = 16):
 # they are asked to exponentiate and answer zeros (that pass's outputs are discarded: dead
 # code, which XLA removes). Every recorded matrix is padded with zeros to the largest size
 # and all of them go through ONE ``vmap``ped :func:`expm`; ``fn`` is traced again and each
-# call gets its block of the result. ``exp([[M, 0], [0, 0]]) = [[exp(M), 0], [0, I]]``, and
-# the padding only adds exact zeros to each product, norm and elimination step, so the
-# numbers are bit for bit those of the separate calls (tested on the built-in loops). Where
-# an exponential's argument depends on an earlier exponential's result, the recorder's zeros
+# call gets its block of the result. ``exp([[M, 0], [0, 0]]) = [[exp(M), 0], [0, I]]``: the
+# padding adds exact zeros to every product, norm and elimination step, so the scaling and
+# the Padé approximant are the same; only the order in which XLA CPU sums a longer product
+# can differ (measured: from 8 terms on), so the blocks equal the separate calls to round-off
+# (a few units in the last place; tested to 1e-14), bit for bit in the scalar loops measured
+# (a 2-state loop's metrics moved in the 13th digit). Where an
+# exponential's argument depends on an earlier exponential's result, the recorder's zeros
 # would have been exponentiated: that is found beforehand from ``fn``'s jaxpr (one more
 # abstract trace) and ``fn`` then runs unpooled.
 
@@ -185,23 +188,24 @@ def _pad(M, K: int):
 
 def pooled_expm(fn):
     """``fn`` with all the exponentials it asks of :func:`expm_phi`, :func:`expm_phis` and
-    :func:`expm_foh` computed as one batched :func:`expm` (per dtype): the same numbers bit
-    for bit, one exponential's program compiled instead of one per call. ``fn`` must be
-    deterministic at trace time (it is traced up to three times); where one exponential's
-    argument depends on another's result it runs as it is."""
+    :func:`expm_foh` computed as one batched :func:`expm` per dtype, every matrix padded with
+    zeros to the largest: the same numbers to round-off (see above), one exponential's program
+    compiled instead of one per call. ``fn`` must be deterministic at trace time (it is traced
+    up to three times); where one exponential's argument depends on another's result it runs
+    as it is."""
 
     @functools.wraps(fn)
     def run(*args, **kwargs):
         with _Pool() as rec:
             fn(*args, **kwargs)
         reqs = rec.requests
-        if len(reqs) < 2 or _chained(fn, args, kwargs, reqs):
-            return fn(*args, **kwargs)
-        results = [None] * len(reqs)
-        by_dtype: dict = {}
+        groups: dict = {}
         for i, r in enumerate(reqs):
-            by_dtype.setdefault(jnp.result_type(r), []).append(i)
-        for idx in by_dtype.values():
+            groups.setdefault(jnp.result_type(r), []).append(i)
+        if len(groups) == len(reqs) or _chained(fn, args, kwargs, reqs):
+            return fn(*args, **kwargs)  # nothing to share, or it cannot be pooled
+        results = [None] * len(reqs)
+        for idx in groups.values():
             K = max(reqs[i].shape[-1] for i in idx)
             E = jax.vmap(expm)(jnp.concatenate([_pad(reqs[i], K) for i in idx]))
             o = 0

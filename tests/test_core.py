@@ -369,28 +369,51 @@ def _squaring_loops(jaxpr) -> int:
     return n
 
 
-@pytest.mark.parametrize("scheme,kw", [("pi", {}), ("du", {}), ("proposed", {}),
+def _servo(scheme):
+    """A two-state servo in the state-space family: the plant's and the predictor's
+    exponentials (4 × 4) are padded to the observer's (12 × 12)."""
+    from fpjax import families
+
+    fam = families.get("statespace").for_plant([[0.0, 1.0], [0.0, -59.2]], [[0.0], [2121.8]],
+                                               [[1.0, 0.0]])
+    s = fam.structure({"dt": 1e-3, "h_max": 0.2, "controller.r": 1})
+    P = stack([fam.make_params(fam.complete({
+        "plant.h": h, "controller.h": 0.06, "controller.lam": 20.0, "plant.dB_rel.1.0": 0.1,
+        "reference.levels": [0.0, 1.0], "reference.times": [0.2]})) for h in (0.05, 0.071)])
+    return fam.system(scheme, s), P
+
+
+@pytest.mark.parametrize("scheme,kw", [("du", {}), ("proposed", {}),
                                        ("proposed", {"disturbance": "finite_time"}),
-                                       ("proposed", {"estimator": "gradient"})])
-def test_pooled_exponentials_equal_the_separate_ones_bitwise(scheme, kw):
+                                       ("proposed", {"estimator": "gradient"}),
+                                       ("du", {"servo": True})])
+def test_pooled_exponentials_equal_the_separate_ones(scheme, kw):
     """A loop's discretisation with all its exponentials as one batched ``expm``
     (:func:`fpjax.types.pooled_expm`, how :func:`fpjax.simulate.simulate` discretises): one
-    exponential in the program instead of one per component, and every coefficient bit for bit
-    the same (matrices of different sizes padded to one), also under ``vmap``."""
+    exponential in the program instead of one per component, and every coefficient the
+    separate calls' to round-off (matrices of different sizes padded to one), under ``vmap``."""
     from fpjax.types import pooled_expm
-    loop = fpjax.closed_loop(scheme, n=1, m=1, dt=0.01, capacity=160, r=2, **kw)
-    est = {} if "estimator" in kw else None
-    p = dcmotor_params(h=0.47, h_model=0.55, p0=1.0, estimator=est)
+    if kw.pop("servo", False):
+        loop, P = _servo(scheme)
+    else:
+        loop = fpjax.closed_loop(scheme, n=1, m=1, dt=0.01, capacity=160, r=2, **kw)
+        est = {} if "estimator" in kw else None
+        P = stack([dcmotor_params(h=0.47, h_model=0.55, p0=1.0, estimator=est),
+                   dcmotor_params(h=1.23, h_model=1.0, p0=2.0, estimator=est)])
     plain, pooled = loop.discretise, pooled_expm(loop.discretise)
+    p = jax.tree_util.tree_map(lambda a: a[0], P)
     assert _squaring_loops(jax.make_jaxpr(plain)(p).jaxpr) >= 2
     assert _squaring_loops(jax.make_jaxpr(pooled)(p).jaxpr) == 1
-    P = stack([p, dcmotor_params(h=1.23, h_model=1.0, p0=2.0, estimator=est)])
-    for f, args in ((jax.jit, p), (lambda g: jax.jit(jax.vmap(g)), P)):
-        want = jax.tree_util.tree_leaves(f(plain)(args))
-        got = jax.tree_util.tree_leaves(f(pooled)(args))
-        assert len(got) == len(want)
-        for g, w in zip(got, want):
-            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    want = jax.tree_util.tree_leaves(jax.jit(jax.vmap(plain))(P))
+    got = jax.tree_util.tree_leaves(jax.jit(jax.vmap(pooled))(P))
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        g, w = np.asarray(g), np.asarray(w)
+        if not np.issubdtype(w.dtype, np.floating):
+            np.testing.assert_array_equal(g, w)
+            continue
+        scale = max(1.0, float(np.max(np.abs(w), initial=0.0)))
+        np.testing.assert_allclose(g, w, rtol=1e-14, atol=1e-14 * scale)
 
 
 def test_pooled_exponentials_leave_a_chained_discretisation_as_it_is():

@@ -14,8 +14,8 @@ returns a :class:`Parts` of pure functions over a params pytree:
   scheme without knobs of its own). Every number is a leaf: new values never recompile.
   :func:`fpjax.simulate.simulate` runs the loop's whole discretisation through
   :func:`fpjax.types.pooled_expm`: the exponentials asked of ``expm_phi``, ``expm_phis`` and
-  ``expm_foh`` become one batched exponential (the same numbers), so ``discretise`` must be
-  pure (it is traced up to three times).
+  ``expm_foh`` become one batched exponential (the same numbers to round-off), so
+  ``discretise`` must be pure (it is traced up to three times).
 - ``init(coeffs, x0, u_hist) -> state``: any pytree (NamedTuples for readable σ diagnostics).
 - ``step(coeffs, state, inputs: SchemeInputs) -> (state, SchemeOut)``. ``inputs`` carries the
   step index ``k``, the time ``t``, the measured state ``x = x(t_k)``, the previous command
