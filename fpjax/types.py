@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import threading
+import weakref
 
 import jax
 import jax.numpy as jnp
@@ -151,15 +152,35 @@ class _Pool:
         _POOLS.stack.pop()
 
 
+_CHAINED = weakref.WeakKeyDictionary()  # fn -> {(structure, shapes): verdict}
+
+
 def _chained(fn, args, kwargs, requests) -> bool:
     """Whether an exponential's argument in ``fn`` depends on an earlier one's result: from
     the jaxpr of ``fn`` with the results as inputs (an equation that reads a result taints
-    all its outputs: conservative). Unanalysable counts as chained."""
+    all its outputs: conservative). Unanalysable counts as chained. Kept per function and
+    argument structure (a loop's scenario and free-loop discretisations ask it twice)."""
     leaves, tdef = jax.tree_util.tree_flatten((args, kwargs))
     is_arr = [isinstance(x, (jax.Array, jax.core.Tracer)) or hasattr(x, "__array__")
               for x in leaves]
     avals = [jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x))
              for x, a in zip(leaves, is_arr) if a]
+    try:
+        memo = _CHAINED.setdefault(fn, {})
+        key = (tdef, tuple((a.shape, str(a.dtype)) for a in avals),
+               tuple((r.shape, str(r.dtype)) for r in requests),
+               tuple(None if a else x for x, a in zip(leaves, is_arr)))
+        hash(key)
+    except TypeError:  # not weak-referenceable or an unhashable static leaf: no memo
+        memo, key = {}, None
+    if key in memo:
+        return memo[key]
+    memo[key] = verdict = _chained_jaxpr(fn, leaves, tdef, is_arr, avals, requests)
+    return verdict
+
+
+def _chained_jaxpr(fn, leaves, tdef, is_arr, avals, requests) -> bool:
+    """:func:`_chained`'s analysis (``fn`` traced abstractly once more)."""
 
     def probe(arr_leaves, results):
         it = iter(arr_leaves)
