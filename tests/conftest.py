@@ -8,6 +8,7 @@ cache is never read or written by the tests."""
 import atexit
 import os
 import shutil
+import sys
 import tempfile
 
 if not os.environ.get("FPJAX_TEST_CACHE_DIR"):
@@ -50,3 +51,29 @@ def _strict_rank_promotion(request):
 def pytest_configure(config):
     config.addinivalue_line("markers", "loose_promotion: run without rank-promotion errors")
     config.addinivalue_line("markers", "slow: longer end-to-end runs")
+
+
+@pytest.fixture
+def sweep_cli(monkeypatch):
+    """``fpjax-sweep`` run in the test's process, its entry point with ``sys.argv`` (for sweeps
+    that are a test's input, not its subject: the CLI's own process is tested in test_sweep and
+    test_store): ``run(cwd, *overrides, multirun=False)``. Its device-count setting is kept
+    from leaking into this process's environment; a non-zero exit fails the test."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    from fpjax.cli import sweep as cli
+
+    def run(cwd, *args, multirun=False):
+        monkeypatch.chdir(cwd)
+        monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+        monkeypatch.setattr(sys, "argv", ["fpjax-sweep", *(["-m"] if multirun else []), *args,
+                                          "sweep.progress=false"])
+        GlobalHydra.instance().clear()
+        try:
+            cli.main()
+        except SystemExit as e:
+            assert not e.code, f"fpjax-sweep exited with {e.code}"
+        finally:
+            GlobalHydra.instance().clear()
+
+    return run

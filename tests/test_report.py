@@ -1,11 +1,8 @@
 """fpjax.report and fpjax-report: the analytic overlays against independent numbers (the README's
 inner-loop peak gains; the closed-form delay margin of a P loop, confirmed by simulation through
-fpjax-sweep), and the reports of a 2-D multirun (controllers side by side) and a Monte-Carlo
-sweep (CDFs, e(t) bands, worst cases)."""
+fpjax-sweep, run in this process), and the reports of a 2-D multirun (controllers side by side)
+and a Monte-Carlo sweep (CDFs, e(t) bands, worst cases)."""
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +11,6 @@ import pytest
 from fpjax import report
 from fpjax.studies.sweep import tables
 
-ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 A, B = -1.0 / 1.1, 894.0 / 1.1
 
 
@@ -38,14 +33,6 @@ def test_pi_delay_margin_closed_form():
     assert np.isinf(report.pi_delay_margin([1e-3], 0.0, A, B)[0])
 
 
-def _sweep(cwd, *args, multirun=False):
-    cmd = [sys.executable, "-m", "fpjax.cli.sweep", *(["-m"] if multirun else []), *args,
-           "sweep.progress=false"]
-    proc = subprocess.run(cmd, env=ENV, capture_output=True, text=True, cwd=cwd, timeout=400)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return proc
-
-
 def _report_cli(capsys, *argv):
     from fpjax.cli import report as report_cli
 
@@ -55,14 +42,14 @@ def _report_cli(capsys, *argv):
 
 
 @pytest.mark.slow
-def test_delay_margin_sweep_agrees_with_analysis(tmp_path):
+def test_delay_margin_sweep_agrees_with_analysis(tmp_path, sweep_cli):
     """fpjax-sweep on the pi scheme (P only, exact model, no disturbance): stable below the
     analytic delay margin, divergent above it; the report overlays the same curve."""
     kp = 5e-3
     h_star = float(report.pi_delay_margin([kp], 0.0, A, B)[0])
     hs = [round(0.8 * h_star, 3), round(1.2 * h_star, 3)]
     out = tmp_path / "pi"
-    _sweep(tmp_path, "study=pi_map", "plant=dcmotor_nominal", "disturbance=none", "T=60",
+    sweep_cli(tmp_path, "study=pi_map", "plant=dcmotor_nominal", "disturbance=none", "T=60",
            "dt=0.005", "controller.ki=0.0", "reference.levels=[100.0]", "reference.amp=0.0",
            "sim.bound=1000.0",
            f"sweep.axes.plant.h=[values,{hs[0]},{hs[1]}]",
@@ -78,8 +65,8 @@ def test_delay_margin_sweep_agrees_with_analysis(tmp_path):
 
 
 @pytest.mark.slow
-def test_multirun_report_side_by_side(tmp_path, capsys):
-    _sweep(tmp_path, "controller=lechappe,fsa", "T=3", "dt=0.01",
+def test_multirun_report_side_by_side(tmp_path, capsys, sweep_cli):
+    sweep_cli(tmp_path, "controller=lechappe,fsa", "T=3", "dt=0.01",
            "sweep.axes={controller: {h_ratio: [values, 0.5, 1.0, 1.5]}, "
            "plant: {h: {values: [0.5, 1.0]}}}", "report.trajectories=0",
            f"hydra.sweep.dir={tmp_path / 'mr'}", multirun=True)
@@ -109,12 +96,12 @@ def test_multirun_report_side_by_side(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_monte_carlo_report_with_time_varying_delay(tmp_path):
+def test_monte_carlo_report_with_time_varying_delay(tmp_path, sweep_cli):
     """Table II Monte-Carlo plus a periodic (amp 0.1 s, period 2 s) and jittered (±0.05 s) true
     delay: the recorded h(t) stays in its band, differs between draws, and the report has its
     CDFs, e(t) bands and worst cases."""
     out = tmp_path / "mc"
-    _sweep(tmp_path, "study=mc_table2", "sweep.samples=48", "T=4", "dt=0.01", "sweep.chunk=16",
+    sweep_cli(tmp_path, "study=mc_table2", "sweep.samples=48", "T=4", "dt=0.01", "sweep.chunk=16",
            "report.trajectories=12", "report.worst=3", "controller=proposed", "h_max=1.7",
            "+sweep.axes.plant.delay.jitter=[values,0.05]",
            "+sweep.axes.plant.delay.amp=[values,0.1]", "plant.delay.period=2.0",

@@ -246,16 +246,12 @@ def test_config_matrices_are_lists_of_rows_and_uncertainty_entries_are_axes():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("study", ["unstable_mc"])  # servo_map: its own test below
-def test_studies_run_from_the_cli_with_a_report(study, tmp_path):
-    import subprocess
-    import sys
-
+def test_studies_run_from_the_cli_with_a_report(study, tmp_path, sweep_cli):
     # a smoke run of the study's config: σ from the CLI is in the servo_map test
     over = {"unstable_mc": ["sweep.samples=4", "sweep.stability=false",
                             "report.trajectories=0"]}[study]
     out = tmp_path / study
-    subprocess.run([sys.executable, "-m", "fpjax.cli.sweep", f"study={study}", *over,
-                    f"hydra.run.dir={out}"], check=True, capture_output=True, text=True)
+    sweep_cli(tmp_path, f"study={study}", *over, f"hydra.run.dir={out}")
     assert (out / "report.md").is_file() and (out / "results.csv").is_file()
 
 
@@ -281,24 +277,18 @@ def test_block_delay_lines_give_the_per_step_numbers_on_a_two_state_plant():
 
 
 @pytest.mark.slow
-def test_servo_study_from_python_gives_the_cli_rows(tmp_path):
+def test_servo_study_from_python_gives_the_cli_rows(tmp_path, sweep_cli):
     """study=servo_map (four cells) runs from the CLI with a report, and through the Hydra-free
     study API, with a report, gives the same rows as fpjax-sweep."""
-    import os
-    import subprocess
-    import sys
-
     from fpjax.studies import SweepSpec, run_sweep
 
     axes = {"plant.h": ["linspace", 0.02, 0.06, 2], "controller.h_ratio": ["values", 0.8, 1.0]}
     cli = tmp_path / "cli"
-    # one XLA device, as in this process: the API run below loads the CLI's compiled loops
+    # the CLI in this process (its devices): the API run below reuses its compiled loops
     # (rows across device counts: test_sweep's killed-sweep test)
-    subprocess.run([sys.executable, "-m", "fpjax.cli.sweep", "study=servo_map",
-                    "sweep.axes.plant.h=[linspace,0.02,0.06,2]",
-                    "sweep.axes.controller.h_ratio=[values,0.8,1.0]", "report.trajectories=2",
-                    f"hydra.run.dir={cli}"], check=True, capture_output=True, text=True,
-                   env={**os.environ, "FPJAX_CPU_DEVICES": "1"})
+    sweep_cli(tmp_path, "study=servo_map", "sweep.axes.plant.h=[linspace,0.02,0.06,2]",
+              "sweep.axes.controller.h_ratio=[values,0.8,1.0]", "report.trajectories=2",
+              f"hydra.run.dir={cli}")
     assert (cli / "report.md").is_file() and (cli / "results.csv").is_file()
     A = [[0.0, 1.0], [0.0, -59.223671168380626]]
     fam = families.get("statespace").for_plant(A, [[0.0], [2121.7940775616407]], [[1.0, 0.0]])
