@@ -57,23 +57,26 @@ def pytest_configure(config):
 def sweep_cli(monkeypatch):
     """``fpjax-sweep`` run in the test's process, its entry point with ``sys.argv`` (for sweeps
     that are a test's input, not its subject: the CLI's own process is tested in test_sweep and
-    test_store): ``run(cwd, *overrides, multirun=False)``. Its device-count setting is kept
-    from leaking into this process's environment; a non-zero exit fails the test."""
+    test_store): ``run(cwd, *overrides, multirun=False, code=0)``, failing the test unless it
+    exits with ``code``. Its device-count setting is kept from leaking into this process's
+    environment."""
     from hydra.core.global_hydra import GlobalHydra
 
     from fpjax.cli import sweep as cli
 
-    def run(cwd, *args, multirun=False):
+    def run(cwd, *args, multirun=False, code=0):
         monkeypatch.chdir(cwd)
         monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
         monkeypatch.setattr(sys, "argv", ["fpjax-sweep", *(["-m"] if multirun else []), *args,
                                           "sweep.progress=false"])
         GlobalHydra.instance().clear()
+        got = 0
         try:
             cli.main()
         except SystemExit as e:
-            assert not e.code, f"fpjax-sweep exited with {e.code}"
+            got = e.code or 0
         finally:
             GlobalHydra.instance().clear()
+        assert got == code, f"fpjax-sweep exited with {got}, not {code}"
 
     return run
