@@ -6,6 +6,7 @@ the in-process tests, the CLIs the tests start as subprocesses and pytest-xdist'
 inherit the environment of the process that created it), and removed at the end; a user's own
 cache is never read or written by the tests."""
 import atexit
+import logging
 import os
 import shutil
 import sys
@@ -58,18 +59,21 @@ def sweep_cli(monkeypatch):
     """``fpjax-sweep`` run in the test's process, its entry point with ``sys.argv`` (for sweeps
     that are a test's input, not its subject: the CLI's own process is tested in test_sweep and
     test_store): ``run(cwd, *overrides, multirun=False, code=0)``, failing the test unless it
-    exits with ``code``. Its device-count setting is kept from leaking into this process's
-    environment."""
+    exits with ``code``. It runs on this process's devices (its host-device-count setting
+    neither starts the backend nor stays in the environment), and the logging handlers Hydra
+    adds are removed after it."""
     from hydra.core.global_hydra import GlobalHydra
 
     from fpjax.cli import sweep as cli
 
     def run(cwd, *args, multirun=False, code=0):
+        jax.devices()  # the backend started first: the CLI's host-device count cannot reach it
         monkeypatch.chdir(cwd)
         monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
         monkeypatch.setattr(sys, "argv", ["fpjax-sweep", *(["-m"] if multirun else []), *args,
                                           "sweep.progress=false"])
         GlobalHydra.instance().clear()
+        saved = _logging_state()
         got = 0
         try:
             cli.main()
@@ -77,6 +81,27 @@ def sweep_cli(monkeypatch):
             got = e.code or 0
         finally:
             GlobalHydra.instance().clear()
+            # Hydra's job logging binds handlers to this test's captured streams: drop them
+            _restore_logging(saved)
         assert got == code, f"fpjax-sweep exited with {got}, not {code}"
 
     return run
+
+
+def _logging_state():
+    loggers = [logging.getLogger()] + [v for v in logging.Logger.manager.loggerDict.values()
+                                       if isinstance(v, logging.Logger)]
+    return {lg: (lg.handlers[:], lg.level, lg.propagate, lg.disabled) for lg in loggers}
+
+
+def _restore_logging(saved):
+    now = [logging.getLogger()] + [v for v in logging.Logger.manager.loggerDict.values()
+                                   if isinstance(v, logging.Logger)]
+    for lg in now:
+        handlers, level, propagate, disabled = saved.get(lg, ([], logging.NOTSET, True, False))
+        for h in lg.handlers[:]:
+            if h not in handlers:
+                lg.removeHandler(h)
+        lg.handlers[:] = handlers
+        lg.setLevel(level)
+        lg.propagate, lg.disabled = propagate, disabled
