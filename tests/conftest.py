@@ -58,15 +58,15 @@ def pytest_configure(config):
 def sweep_cli(monkeypatch):
     """``fpjax-sweep`` run in the test's process, its entry point with ``sys.argv`` (for sweeps
     that are a test's input, not its subject: the CLI's own process is tested in test_sweep and
-    test_store): ``run(cwd, *overrides, multirun=False, code=0)``, failing the test unless it
-    exits with ``code``. It runs on this process's devices (its host-device-count setting
+    test_store): ``run(cwd, *overrides, multirun=False)``, failing the test unless it exits
+    with 0. It runs on this process's devices (its host-device-count setting
     neither starts the backend nor stays in the environment), and the logging handlers Hydra
     adds are removed after it."""
     from hydra.core.global_hydra import GlobalHydra
 
     from fpjax.cli import sweep as cli
 
-    def run(cwd, *args, multirun=False, code=0):
+    def run(cwd, *args, multirun=False):
         jax.devices()  # the backend started first: the CLI's host-device count cannot reach it
         monkeypatch.chdir(cwd)
         monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
@@ -83,7 +83,7 @@ def sweep_cli(monkeypatch):
             GlobalHydra.instance().clear()
             # Hydra's job logging binds handlers to this test's captured streams: drop them
             _restore_logging(saved)
-        assert got == code, f"fpjax-sweep exited with {got}, not {code}"
+        assert got == 0, f"fpjax-sweep exited with {got}"
 
     return run
 

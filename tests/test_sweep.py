@@ -346,13 +346,14 @@ def test_killed_sweep_resumes_to_the_uninterrupted_table(tmp_path):
     ("sweep.axes={plant: {h: {values: []}}}", ["empty"]),
     ("sweep.axes={plant: {db_rel: {normal: [0.0, 0.0]}}}", ["std > 0"]),
 ])
-def test_bad_input_clear_message_nothing_written(tmp_path, override, words, sweep_cli, capsys):
+def test_bad_input_clear_message_nothing_written(tmp_path, override, words):
     out = tmp_path / "nothing" / "here"
-    capsys.readouterr()
-    sweep_cli(tmp_path, override, f"hydra.run.dir={out}", code=2)
-    err = capsys.readouterr().err
-    assert "fpjax: error:" in err
+    proc = subprocess.run([sys.executable, "-m", "fpjax.cli.sweep", override,
+                           f"hydra.run.dir={out}"], env=ENV, capture_output=True, text=True,
+                          cwd=tmp_path, timeout=120)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "fpjax: error:" in proc.stderr
     for w in words:
-        assert w in err
+        assert w in proc.stderr
     assert not (tmp_path / "nothing").exists()
-    assert "Traceback" not in err
+    assert "Traceback" not in proc.stderr
