@@ -111,10 +111,10 @@ def expm(M, max_squarings: int = 16):
 # the Padé approximant are the same; only the order in which XLA CPU sums a longer product
 # can differ (measured: from 8 terms on), so the blocks equal the separate calls to round-off
 # (a few units in the last place; tested to 1e-14), bit for bit in the scalar loops measured
-# (a 2-state loop's metrics moved in the 13th digit). Where an
-# exponential's argument depends on an earlier exponential's result, the recorder's zeros
-# would have been exponentiated: that is found beforehand from ``fn``'s jaxpr (one more
-# abstract trace) and ``fn`` then runs unpooled.
+# (a 2-state loop's metrics moved in the 13th digit). Where an exponential's argument depends
+# on an earlier exponential's result, the recorder's zeros would have been exponentiated: that
+# is found beforehand from ``fn``'s jaxpr (one more abstract trace) and ``fn`` then runs
+# unpooled.
 
 _POOLS = threading.local()
 

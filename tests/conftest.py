@@ -88,20 +88,18 @@ def sweep_cli(monkeypatch):
     return run
 
 
+def _loggers():
+    return [logging.getLogger()] + [v for v in logging.Logger.manager.loggerDict.values()
+                                    if isinstance(v, logging.Logger)]
+
+
 def _logging_state():
-    loggers = [logging.getLogger()] + [v for v in logging.Logger.manager.loggerDict.values()
-                                       if isinstance(v, logging.Logger)]
-    return {lg: (lg.handlers[:], lg.level, lg.propagate, lg.disabled) for lg in loggers}
+    return {lg: (lg.handlers[:], lg.level, lg.propagate, lg.disabled) for lg in _loggers()}
 
 
 def _restore_logging(saved):
-    now = [logging.getLogger()] + [v for v in logging.Logger.manager.loggerDict.values()
-                                   if isinstance(v, logging.Logger)]
-    for lg in now:
+    for lg in _loggers():
         handlers, level, propagate, disabled = saved.get(lg, ([], logging.NOTSET, True, False))
-        for h in lg.handlers[:]:
-            if h not in handlers:
-                lg.removeHandler(h)
         lg.handlers[:] = handlers
         lg.setLevel(level)
         lg.propagate, lg.disabled = propagate, disabled

@@ -393,6 +393,7 @@ def test_pooled_exponentials_equal_the_separate_ones(scheme, kw):
     exponential in the program instead of one per component, and every coefficient the
     separate calls' to round-off (matrices of different sizes padded to one), under ``vmap``."""
     from fpjax.types import pooled_expm
+    kw = dict(kw)  # the parametrize dict is shared: not popped in place
     if kw.pop("servo", False):
         loop, P = _servo(scheme)
     else:
