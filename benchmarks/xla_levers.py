@@ -32,7 +32,28 @@ CONFIGS = {  # name: (extra XLA flags on top of fpjax's own, what-if change of t
     "new fusion emitters": ("--xla_cpu_use_fusion_emitters=true", ""),
     # what-if, not a result: the divergence freeze removed (a diverged scenario would go on)
     "no freeze (what-if)": ("", "nofreeze"),
+    # what-if, not a result: no metric accumulated in the step (only the divergence flag and
+    # time stay), the most that moving the metrics out of the step could save
+    "no metrics (what-if)": ("", "nometrics"),
 }
+
+# the step's metric update in fpjax/simulate.py, and what the "nometrics" what-if puts there
+_ACC_UPDATE = "                a = Acc(a.se_tail + wt * e * e,"
+_NO_METRICS = ("                a = a._replace(diverged=a.diverged | bad, t_diverge=jnp.where("
+               "now_bad, t + dt, a.t_diverge))\n                _unused = Acc(a.se_tail,")
+
+
+def without_metrics() -> None:
+    """Re-define ``fpjax.simulate`` from its source with the step's metric update replaced (in
+    this process only): a what-if for the profile, never a result."""
+    import fpjax.simulate  # noqa: F401  (the package exports a function of the same name)
+
+    sim = sys.modules["fpjax.simulate"]
+    src = Path(sim.__file__).read_text()
+    if src.count(_ACC_UPDATE) != 1:
+        raise SystemExit("xla_levers: the metric update of fpjax/simulate.py moved; update "
+                         "_ACC_UPDATE")
+    exec(compile(src.replace(_ACC_UPDATE, _NO_METRICS), sim.__file__, "exec"), sim.__dict__)
 
 
 _INSTR = re.compile(r"\s*(ROOT )?%[\w.\-]+ = (.*?) ([a-z\-]+)\(")  # name = shape opcode(
@@ -103,6 +124,8 @@ def child(args) -> None:
         loop = bench.loop(args.scheme)
         if args.whatif == "nofreeze":
             loop = loop._replace(freeze=lambda old, new, stop: new)
+        elif args.whatif == "nometrics" and n == steps:
+            without_metrics()
         f = fpjax.batch.simulator(loop, n * bench.DT, stability=False)
         t0 = time.perf_counter()
         jax.block_until_ready(f(bench.jax_params(chunk)))
