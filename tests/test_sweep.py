@@ -314,6 +314,9 @@ def test_killed_sweep_resumes_to_the_uninterrupted_table(tmp_path):
     rerun = _sweep(killed, "sweep.chunk=2")
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     assert f"resuming: {len(done)}/20 chunks already done" in rerun.stderr
+    # JAX's backend probing ("Unable to initialize backend 'tpu'", an INFO record under Hydra's
+    # INFO root logger) is not a user's concern: the CLIs lower it to WARNING
+    assert "Unable to initialize backend" not in rerun.stdout + rerun.stderr
     for p in done:  # finished chunks are read back, not recomputed
         assert p.stat().st_mtime_ns == stamps[p.name]
 

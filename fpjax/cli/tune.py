@@ -29,7 +29,8 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from fpjax.cli.cache import use_cache_setting
-from fpjax.cli.common import carried_presets, config_structure, config_values, fail, plant_kind
+from fpjax.cli.common import (carried_presets, config_structure, config_values, fail, plant_kind,
+                              quiet_logs)
 from fpjax.cli.paths import config_dir
 from fpjax.validate import FpjaxInputError
 
@@ -162,6 +163,7 @@ def run_cfg(cfg: DictConfig, out: Path | None = None):
 def main(cfg: DictConfig) -> float:
     """Hydra entry point; returns the objective (so sweepers can minimise it)."""
     use_cache_setting(cfg)
+    quiet_logs()
     try:
         return run_cfg(cfg)
     except FpjaxInputError as e:
