@@ -15,6 +15,7 @@ from typing import Any
 import jax.numpy as jnp
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from fpjax.cli.cache import use_cache_setting
 from fpjax.observer import DISTURBANCE_METHODS, GAIN_RULES
 from fpjax.knobs import RULE
 from fpjax.validate import FpjaxInputError, check_record_every
@@ -349,6 +350,13 @@ def quiet_logs() -> None:
 
     for name in ("jax", "jax._src.xla_bridge", "matplotlib", "absl"):
         logging.getLogger(name).setLevel(logging.WARNING)
+
+
+def start_job(cfg: DictConfig) -> None:
+    """What every Hydra entry point does first: the compilation cache from ``cfg.cache_dir``
+    (the key taken out of ``cfg``) and the libraries' INFO logs lowered."""
+    use_cache_setting(cfg)
+    quiet_logs()
 
 
 def fail(err: Exception) -> None:

@@ -23,9 +23,8 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from fpjax.cli.cache import use_cache_setting
-from fpjax.cli.common import (carried_presets, check_run, fail, plant_kind, quiet_logs,
-                              scheme_of, to_plain)
+from fpjax.cli.common import (carried_presets, check_run, fail, plant_kind, scheme_of,
+                              start_job, to_plain)
 from fpjax.cli.paths import config_dir
 from fpjax.validate import FpjaxInputError
 
@@ -155,8 +154,7 @@ def _outdir() -> Path:
 @hydra.main(version_base=None, config_path=config_dir(), config_name="sim")
 def main(cfg: DictConfig) -> float:
     """Hydra entry point. Returns the first run's rms_e_tail (for sweepers)."""
-    use_cache_setting(cfg)
-    quiet_logs()
+    start_job(cfg)
     outdir = _outdir()
     try:
         entries = execute(cfg, outdir)

@@ -36,8 +36,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from fpjax.cli.cache import use_cache_setting
-from fpjax.cli.common import (carried_presets, fail, plant_kind, quiet_logs, to_plain,
+from fpjax.cli.common import (carried_presets, fail, plant_kind, start_job, to_plain,
                               varying_delay)
 from fpjax.cli.paths import config_dir, sweeps_dir
 from fpjax.validate import FpjaxInputError
@@ -231,8 +230,7 @@ def _remove_if_empty(out: Path) -> None:
 
 @hydra.main(version_base=None, config_path=config_dir(), config_name="sweep")
 def _hydra_main(cfg: DictConfig) -> float:
-    use_cache_setting(cfg)
-    quiet_logs()
+    start_job(cfg)
     out = _outdir(cfg)
     try:
         summary = execute(cfg, out)

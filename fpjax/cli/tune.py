@@ -28,9 +28,8 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from fpjax.cli.cache import use_cache_setting
 from fpjax.cli.common import (carried_presets, config_structure, config_values, fail, plant_kind,
-                              quiet_logs)
+                              start_job)
 from fpjax.cli.paths import config_dir
 from fpjax.validate import FpjaxInputError
 
@@ -162,8 +161,7 @@ def run_cfg(cfg: DictConfig, out: Path | None = None):
 @hydra.main(version_base=None, config_path=config_dir(), config_name="tune")
 def main(cfg: DictConfig) -> float:
     """Hydra entry point; returns the objective (so sweepers can minimise it)."""
-    use_cache_setting(cfg)
-    quiet_logs()
+    start_job(cfg)
     try:
         return run_cfg(cfg)
     except FpjaxInputError as e:
