@@ -13,7 +13,10 @@ Everything that turns "simulate one scenario" into "simulate S scenarios" lives 
 - :class:`Batched`: a batched function called on row-padded, sharded inputs (a multiple of the
   device count, at least ``min_rows`` rows per device), with the padding cut off;
 - :func:`run_in_chunks`: the host loop over fixed-size chunks (the result store's loop,
-  :meth:`fpjax.store.Store.run`, uses :func:`take_rows` for its chunks too).
+  :meth:`fpjax.store.Store.run`, uses :func:`take_rows` for its chunks too);
+- :func:`compile_ahead`: a lowered program's XLA compile on a background thread (XLA compiles
+  without holding Python's lock), so the caller traces the next program, or runs one already
+  compiled, meanwhile; the executable is the one ``.compile()`` gives.
 
 XLA specialises a batch of one (a squeezed dimension, other kernels, other round-off): a sweep
 calls :class:`Batched` with ``min_rows=2`` so its rows never depend on the chunk size or the
@@ -22,6 +25,9 @@ every process's devices.
 """
 from __future__ import annotations
 
+import os
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable
 
 import jax
@@ -110,6 +116,28 @@ def _mesh_of(devices) -> Mesh | None:
     return local_mesh(devices)
 
 
+# ------------------------------------------------------------------------------------------
+# Compiling ahead
+# ------------------------------------------------------------------------------------------
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def compile_ahead(lowered) -> Future:
+    """``lowered.compile()`` (a :class:`jax.stages.Lowered`, or anything with ``compile()``)
+    on a background thread; returns its :class:`concurrent.futures.Future` (``.result()`` is
+    the compiled program, or raises what the compile raised). Tracing and lowering stay on the
+    caller's thread, under its JAX settings; only XLA's compile, which runs without holding
+    Python's lock, moves. At most as many compiles run at once as there are CPU cores."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1),
+                                       thread_name_prefix="fpjax-compile")
+    return _POOL.submit(lowered.compile)
+
+
 class Batched:
     """``many(batch) -> outputs`` (both with a leading batch axis) jitted and, over a mesh of
     several devices, split with ``shard_map`` (no collectives). Inputs are padded to a multiple
@@ -145,15 +173,34 @@ class Batched:
         return out if batch_size(padded) == S else cut_rows(out, S)
 
     def lower(self, example):
+        """Trace and lower for ``example``'s shapes (now, on this thread); the result's
+        ``compile()`` gives a :class:`Batched` running the compiled program, its
+        ``compile_ahead()`` a Future of one (:func:`compile_ahead`)."""
         outer = self
+        lowered = self.run.lower(self.pad(example)[0])
+
+        def wrap(compiled):
+            b = Batched.__new__(Batched)
+            b.__dict__.update(outer.__dict__)
+            b.run = compiled
+            return b
 
         class _Lowered:
             def compile(self):
-                compiled = outer.run.lower(outer.pad(example)[0]).compile()
-                b = Batched.__new__(Batched)
-                b.__dict__.update(outer.__dict__)
-                b.run = compiled
-                return b
+                return wrap(lowered.compile())
+
+            def compile_ahead(self) -> Future:
+                done: Future = Future()
+                inner = compile_ahead(lowered)
+
+                def hand_over(f):
+                    try:
+                        done.set_result(wrap(f.result()))
+                    except BaseException as err:  # noqa: BLE001 - the caller's result() raises it
+                        done.set_exception(err)
+
+                inner.add_done_callback(hand_over)
+                return done
 
         return _Lowered()
 
@@ -235,6 +282,6 @@ def concat(results):
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *results)
 
 
-__all__ = ["AXIS", "Batched", "batch_size", "concat", "cut_rows", "global_mesh", "local_mesh",
-           "pad_rows", "run_in_chunks", "shard", "simulator", "take_rows", "to_numpy",
+__all__ = ["AXIS", "Batched", "batch_size", "compile_ahead", "concat", "cut_rows", "global_mesh",
+           "local_mesh", "pad_rows", "run_in_chunks", "shard", "simulator", "take_rows", "to_numpy",
            "vmapped"]

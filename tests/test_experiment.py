@@ -182,8 +182,13 @@ def test_python_runner_refuses_bad_settings_before_compiling(settings, words, tm
 
     from fpjax.studies.experiment import run_experiment
 
+    from fpjax.studies.experiment import prepare
+
     base = dict(family="scalar", schemes="lechappe", values=DCMOTOR, T=3, record_every=5,
                 structure={"dt": 0.01, "h_max": 2.0})
+    # building the valid base's params runs (and compiles, in a fresh process) JAX's eager
+    # one-operation programs; what must not compile is a simulation
+    prepare({**base, "schemes": ["fsa", "lechappe"]}, None, lambda *a: None)
     jax.config.update("jax_log_compiles", True)
     try:
         with caplog.at_level(logging.WARNING, logger="jax"):

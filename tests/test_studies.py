@@ -76,6 +76,31 @@ def test_python_study_gives_the_cli_rows_bitwise(tmp_path):
     assert "8 scenarios per job" in text
 
 
+def test_recorded_trajectories_compiled_ahead_equal_the_inline_recording(tmp_path,
+                                                                           monkeypatch):
+    """The report's recording program is compiled on a background thread while the sweep runs;
+    the recorded rows are bit for bit those of the program compiled where it is used."""
+    from fpjax.studies.sweep import run as runner
+
+    made = []
+    real = runner._trajectory_program
+    monkeypatch.setattr(runner, "_trajectory_program",
+                        lambda *a: made.append(1) or real(*a))
+    sp = spec(report={"enabled": False, "trajectories": 3})
+    run_sweep(sp, tmp_path / "ahead", progress=False, log=None)
+    assert made == [1]
+    p = plan_sweep(sp, log=lambda m: None)
+    table = tables.read_table(tmp_path / "ahead")
+    (tmp_path / "inline").mkdir()
+    runner._trajectories(p, table, tmp_path / "inline",
+                         p["family"].system(p["scheme"], p["structure"]), lambda m: None)
+    with np.load(tmp_path / "ahead" / "traj.npz") as za, \
+            np.load(tmp_path / "inline" / "traj.npz") as zb:
+        assert za["x"].shape[0] == 3
+        for k in ("idx", "x", "u", "x_r", "t"):
+            np.testing.assert_array_equal(za[k], zb[k], err_msg=k)
+
+
 def test_rerun_does_nothing_and_an_interrupted_study_resumes(tmp_path):
     whole = tmp_path / "whole"
     run_sweep(spec(), whole, progress=False, log=None)

@@ -7,11 +7,13 @@ schemes run again with those knobs changed; a ``None`` value removes the base's 
 table's default or rule applies). :func:`plan_runs` expands schemes × variants the way the
 family says (:attr:`fpjax.families.base.Family.experiment_variants`); :func:`prepare` checks
 every run and builds its params before anything compiles; :func:`run_experiment` simulates them
-(one compiled program per structure) and writes into ``outdir``:
+(one compiled program per structure: all traced first, in order, while XLA compiles them on
+background threads, :func:`fpjax.batch.compile_ahead`) and writes into ``outdir``:
 
 - ``metrics.json``: ``{"experiment", "plant", "reference", "metric_names", "runs": [{"label",
   "controller", "description", "settings", "metrics", "wall_s"}]}`` (metric names of
-  :data:`fpjax.simulate.METRIC_NAMES`; a family with several outputs gives per-output lists);
+  :data:`fpjax.simulate.METRIC_NAMES`; a family with several outputs gives per-output lists;
+  ``wall_s``: the run's simulation, its program already compiled);
 - ``trajectory.npz`` (with ``record_every``): ``t``, ``x``, ``u``, ``x_r``, ``prediction``, ...
   with a leading run axis, and ``labels``;
 - ``summary.md`` and, with ``plots``, PNG figures.
@@ -320,21 +322,30 @@ def run_experiment(settings, outdir=None, *, names: Mapping | None = None, log=p
     ``log`` gets one line per run, ``note`` the notices (a growth rate not measured)."""
     import jax
 
+    from fpjax.batch import compile_ahead
+
     spec = as_spec(settings)
     fam, runs, st = prepare(spec, names, note)
     writer = get_writer(getattr(fam, "experiment_writer", "tracking"))
     rec, T = st["record_every"], st["T"]
     entries, traces = [], []
-    compiled = {}  # one program per structure, reused across variants
+    # one program per structure (and shapes), reused across variants: every program is traced
+    # here first, in order, and XLA compiles them on background threads meanwhile, so the runs
+    # below wait only for what is still compiling
+    programs, keys = {}, []
     for run in runs:
+        leaves, tree = jax.tree_util.tree_flatten(run["params"])
         key = (run["scheme"], tuple(sorted((k, str(v)) for k, v in run["structure"].items())),
-               str(run["stability"]))
-        if key not in compiled:
+               str(run["stability"]), str(tree), tuple(str(jax.typeof(x)) for x in leaves))
+        keys.append(key)
+        if key not in programs:
             system = run["family"].system(run["scheme"], run["structure"])
             fn = jax.jit(lambda p, system=system, rf=run["family"], s=run["stability"]:
                          rf.simulate(system, p, T, record_every=rec, stability=s))
-            compiled[key] = (system, fn)
-        system, fn = compiled[key]
+            programs[key] = (system, compile_ahead(fn.trace(run["params"]).lower()))
+    for run, key in zip(runs, keys):
+        system, program = programs[key]
+        fn = program.result()
         t0 = time.perf_counter()
         res = jax.block_until_ready(fn(run["params"]))
         wall = time.perf_counter() - t0

@@ -100,11 +100,17 @@ def _run_and_assemble(p, out: Path, store, part, steal, progress, log) -> dict:
     if p["block"]:
         log(f"fpjax-sweep: delay lines in blocks of {p['block']} steps (sim.block)")
     fn = batch_fn(fam, system, p["T"], p["dtype"], n_dev=n_dev, stability=p["stability"])
-    timing = {}
+    timing, ahead = {}, {}
 
     def compile_once(example):
         t = time.perf_counter()
-        compiled = fn.lower(example).compile()
+        program = fn.lower(example).compile_ahead()  # XLA compiles it on a background thread
+        if part[1] == 1 and _trajectory_plan(p)[0] > 0 and not (out / "traj.npz").exists():
+            # meanwhile the report's recording program is traced here, then compiled in the
+            # background too, while the chunks run
+            ahead["trajectories"] = _trajectory_program(p, fam.system(p["scheme"],
+                                                                      p["structure"]))
+        compiled = program.result()
         timing["compile_s"] = time.perf_counter() - t
         log(f"fpjax-sweep: compiled in {timing['compile_s']:.1f} s")
         return compiled
@@ -128,7 +134,8 @@ def _run_and_assemble(p, out: Path, store, part, steal, progress, log) -> dict:
                 "of the sweep present): the part that finishes last assembles the study")
             return {"failure_rate": float("nan"), "part": f"{part[0]}/{part[1]}",
                     "chunks_done": n_done, "n_chunks": total}
-        summary = _assemble(p, out, raw, timing, wall, run_s, log)
+        summary = _assemble(p, out, raw, timing, wall, run_s, log,
+                            ahead.get("trajectories"))
         manifest = store.seal(manifest)
         if p["report"]["enabled"]:
             from fpjax import report
@@ -142,8 +149,10 @@ def _run_and_assemble(p, out: Path, store, part, steal, progress, log) -> dict:
 
 
 
-def _assemble(p, out: Path, raw: dict, timing: dict, wall: float, run_s: float, log) -> dict:
-    """results.csv/npz, summary.json and the recorded trajectories from the chunks' rows."""
+def _assemble(p, out: Path, raw: dict, timing: dict, wall: float, run_s: float, log,
+              program=None) -> dict:
+    """results.csv/npz, summary.json and the recorded trajectories from the chunks' rows
+    (``program``: the recording program from :func:`_trajectory_program`, if compiled ahead)."""
     dsg, cols, fam, spec = p["design"], p["columns"], p["family"], p["spec"]
     steps = int(round(p["T"] / p["dt"]))
     table = {k: dsg.columns[k] for k in ("scenario", "grid", "draw")}
@@ -169,18 +178,35 @@ def _assemble(p, out: Path, raw: dict, timing: dict, wall: float, run_s: float, 
     st.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     if p["report"]["trajectories"] > 0:
         # per-step delay lines: any record_every (block mode records at block multiples only)
-        _trajectories(p, table, out, fam.system(p["scheme"], p["structure"]), log)
+        _trajectories(p, table, out, fam.system(p["scheme"], p["structure"]), log, program)
     return summary
 
 
-def _trajectories(p, table, out, system, log):
-    """Re-run a small subsample (the worst scenarios + a seeded random set) with recording."""
+def _trajectory_plan(p) -> tuple[int, int]:
+    """(scenarios recorded, record_every) of the report's trajectories."""
     rep = p["report"]
-    n_traj = int(rep["trajectories"])
-    metric = tables.resolve_metric(str(rep["metric"]), list(table))
     steps = int(round(p["T"] / p["dt"]))
     rec = rep["record_every"]
-    rec = max(1, steps // 1000) if rec in (None, 0) else int(rec)
+    return int(rep["trajectories"]), max(1, steps // 1000) if rec in (None, 0) else int(rec)
+
+
+def _trajectory_program(p, system):
+    """The recording program of :func:`_trajectories` (per-step delay lines, so any
+    ``record_every``), lowered for its batch of recorded rows and compiled on a background
+    thread (:func:`fpjax.batch.compile_ahead`): a Future of the compiled :class:`Batched`."""
+    n_traj, rec = _trajectory_plan(p)
+    fn = batch_fn(p["family"], system, p["T"], p["dtype"], record_every=rec)
+    rows = np.zeros(n_traj, int)
+    return fn.lower({k: v[rows] for k, v in p["columns"].items()}).compile_ahead()
+
+
+def _trajectories(p, table, out, system, log, program=None):
+    """Re-run a small subsample (the worst scenarios + a seeded random set) with recording
+    (``program``: a Future of the compiled recording program, from
+    :func:`_trajectory_program`)."""
+    rep = p["report"]
+    n_traj, rec = _trajectory_plan(p)
+    metric = tables.resolve_metric(str(rep["metric"]), list(table))
     idx = tables.subsample_indices(table, metric, n_traj, int(rep["worst"]), int(p["design"].seed))
     tpath = out / "traj.npz"
     tag = sw.fingerprint([p["fingerprint"], idx.tolist(), rec])
@@ -191,8 +217,11 @@ def _trajectories(p, table, out, system, log):
                     return
         except Exception:  # noqa: BLE001 - an unreadable recording is made again
             pass
-    fn = batch_fn(p["family"], system, p["T"], p["dtype"], record_every=rec)
     pad = np.concatenate([idx, np.full(n_traj - idx.size, idx[-1], int)]) if idx.size else idx
+    if program is not None and pad.size == n_traj:
+        fn = program.result()
+    else:
+        fn = batch_fn(p["family"], system, p["T"], p["dtype"], record_every=rec)
     tr = fn({k: v[pad] for k, v in p["columns"].items()})
     tr = jax.tree_util.tree_map(lambda a: np.asarray(a)[: idx.size], tr)
     worst = tables.worst_indices(table, metric, int(rep["worst"]))
