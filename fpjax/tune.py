@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import Future
 from typing import Callable, Mapping, NamedTuple, Sequence
 
 import jax
@@ -51,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from fpjax.batch import run_in_chunks
+from fpjax.batch import batch_size, compile_ahead, run_in_chunks, take_rows
 from fpjax.families.scalar import SCALAR_KNOBS, VECTOR_KNOBS, complete
 from fpjax.families.scalar import make_batch as scalar_make_batch
 from fpjax.simulate import n_steps, simulate, simulate_batch
@@ -579,10 +580,9 @@ def evaluate(system, T: float, base: Mapping, sampled: Mapping, tuned: Mapping, 
     key = ("eval", id(system), float(T), cost)
     cache = fn_cache if fn_cache is not None else {}
     if key not in cache:
-        def many(P):
-            r = simulate_batch(system, P, T)
-            return r.metrics, r.acc
-        cache[key] = jax.jit(many)
+        cache[key] = _eval_program(system, T)
+    if isinstance(cache[key], Future):  # compiled ahead (evaluate_ahead)
+        cache[key] = cache[key].result()
     outs = run_in_chunks(cache[key], params, chunk)
     metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *[o[0] for o in outs])
     acc = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *[o[1] for o in outs])
@@ -595,6 +595,30 @@ def evaluate(system, T: float, base: Mapping, sampled: Mapping, tuned: Mapping, 
         v = np.asarray(getattr(metrics, name))
         out[name] = v[:, 0] if v.ndim == 2 else v
     return out
+
+
+def _eval_program(system, T: float):
+    def many(P):
+        r = simulate_batch(system, P, T)
+        return r.metrics, r.acc
+
+    return jax.jit(many)
+
+
+def evaluate_ahead(system, T: float, base: Mapping, sampled: Mapping, tuned: Mapping, *,
+                   chunk: int = 256, dtype=jnp.float64, cost: str = "ise",
+                   fn_cache: dict, make_batch: Callable | None = None) -> None:
+    """Trace :func:`evaluate`'s program for these arguments' shapes now and compile it on a
+    background thread (:func:`fpjax.batch.compile_ahead`), into ``fn_cache``: a later
+    :func:`evaluate` with the same system, horizon, cost and cache (any values of the same
+    shapes) waits only for what is still compiling."""
+    tuned = {k: jnp.asarray(v, dtype) for k, v in tuned.items()}
+    params = build_batch(base, sampled, tuned, dtype, make_batch)
+    c = max(1, min(int(chunk), batch_size(params)))  # run_in_chunks' chunk shape
+    key = ("eval", id(system), float(T), cost)
+    if key not in fn_cache:
+        fn_cache[key] = compile_ahead(_eval_program(system, T).lower(take_rows(params, 0, c,
+                                                                               c)))
 
 
 def summarise(ev: Mapping, alpha: float) -> dict:

@@ -142,6 +142,30 @@ def test_diverging_scenario_gives_finite_informative_gradient(proposed):
     assert tn.step._cache_size() == 1
 
 
+def test_held_out_simulator_compiled_ahead_gives_the_same_metrics():
+    """fpjax.tune.evaluate_ahead traces the held-out simulator now and compiles it in the
+    background; evaluate then uses it (a second set of values of the same shapes too) and its
+    metrics are those of the simulator compiled where it is used, bit for bit."""
+    system = fpjax.closed_loop("proposed", n=1, m=1, dt=1e-2, capacity=capacity_for(1.2, 1e-2),
+                               r=1)
+    sampler, lo, hi = tu.sampler_of({"plant.db_rel": (-0.2, 0.2)})
+    cols = tu.sample_columns(sampler, jax.random.PRNGKey(4), 5, lo, hi, jnp.float64)
+    sets = [{"controller.kp": KP0, "controller.ki": KI0}, {"controller.kp": 0.8 * KP0,
+                                                          "controller.ki": KI0}]
+    cache: dict = {}
+    tu.evaluate_ahead(system, 4.0, _base(), cols, sets[0], chunk=4, fn_cache=cache)
+    (entry,) = cache.values()
+    assert hasattr(entry, "result")  # a Future until evaluate takes it
+    ahead = [tu.evaluate(system, 4.0, _base(), cols, v, chunk=4, fn_cache=cache) for v in sets]
+    assert not hasattr(next(iter(cache.values())), "result")
+    here = [tu.evaluate(system, 4.0, _base(), cols, v, chunk=4) for v in sets]
+    for a, b in zip(ahead, here):
+        assert set(a) == set(b)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert not np.array_equal(ahead[0]["cost"], ahead[1]["cost"])
+
+
 def test_reparameterisations():
     z = jnp.asarray(0.0)
     for tr in ("log", "softplus", "identity"):

@@ -652,31 +652,48 @@ def objective(spec: TuneSpec, values: Mapping | None = None, out_dir=None, *,
 # ------------------------------------------------------------------------------------------
 # Held-out evaluation
 # ------------------------------------------------------------------------------------------
-def _held_out(P, value_sets, log=None):
-    """Per-scenario metrics of each set of knob values on the held-out set (one compiled
-    simulator for all)."""
+def _held_out_set(P, ahead=None) -> dict:
+    """The held-out set's system, sampled columns and base values, and the cache of its
+    compiled simulator; with ``ahead`` (a set of knob values) that simulator is traced now and
+    compiled on a background thread (:func:`fpjax.tune.evaluate_ahead`)."""
     import jax
+
+    from fpjax import tune as tu
+
+    ev, dtype = P["eval"], P["dtype"]
+    es = {**P["structure"], "dt": ev["dt"]}
+    held = {"structure": es, "system": P["family"].system(P["scheme"], es),
+            "cols": tu.sample_columns(P["sampler"], jax.random.PRNGKey(ev["seed"]), ev["n"],
+                                      P["lo"], P["hi"], dtype),
+            "base": tu.base_arrays(P["base"], dtype), "cache": {},
+            "extra": {} if P["make_batch"] is None else {"make_batch": P["make_batch"]}}
+    if ahead is not None:
+        tu.evaluate_ahead(held["system"], ev["T"], held["base"], held["cols"], ahead,
+                          chunk=ev["chunk"], dtype=dtype, cost=P["settings"]["cost"],
+                          fn_cache=held["cache"], **held["extra"])
+    return held
+
+
+def _held_out(P, value_sets, log=None, held=None):
+    """Per-scenario metrics of each set of knob values on the held-out set (one compiled
+    simulator for all; ``held``: :func:`_held_out_set`'s, made earlier)."""
     import jax.numpy as jnp
 
     from fpjax import tune as tu
 
     st, ev, dtype = P["settings"], P["eval"], P["dtype"]
-    es = {**P["structure"], "dt": ev["dt"]}
-    family = P["family"]
-    system = family.system(P["scheme"], es)
-    cols = tu.sample_columns(P["sampler"], jax.random.PRNGKey(ev["seed"]), ev["n"], P["lo"],
-                             P["hi"], dtype)
-    base = tu.base_arrays(P["base"], dtype)
+    held = held if held is not None else _held_out_set(P)
+    family, es = P["family"], held["structure"]
+    system, cols, base = held["system"], held["cols"], held["base"]
     build = P["make_batch"] or family.make_batch
     for vals in value_sets:
         family.check_params(build({**base, **cols, **{k: jnp.asarray(v, dtype)
                                                       for k, v in vals.items()}}, dtype),
                             es, P["scheme"], batched=True)
-    extra = {} if P["make_batch"] is None else {"make_batch": P["make_batch"]}
-    cache: dict = {}
     t0 = time.perf_counter()
     out = [tu.evaluate(system, ev["T"], base, cols, vals, chunk=ev["chunk"], dtype=dtype,
-                       cost=st["cost"], fn_cache=cache, **extra) for vals in value_sets]
+                       cost=st["cost"], fn_cache=held["cache"], **held["extra"])
+           for vals in value_sets]
     if log:
         log(f"[tune] held-out: {ev['n']} scenarios x {len(value_sets)} at dt={ev['dt']} in "
             f"{time.perf_counter() - t0:.1f} s")
@@ -743,6 +760,7 @@ def run_tune(spec: TuneSpec, out_dir, *, names: Mapping | None = None,
     import jax
 
     from fpjax import tune as tu
+    from fpjax.batch import compile_ahead
 
     P = prepare(spec, names)
     st = P["settings"]
@@ -762,17 +780,24 @@ def run_tune(spec: TuneSpec, out_dir, *, names: Mapping | None = None,
         f"T={spec.T} s, dt={P['structure']['dt']} s, {st['risk']}/{st['cost']}, "
         + (f"delay lines in blocks of {blk} steps" if (blk := getattr(P["system"], "block", 0))
            else "per-step delay lines") + "; compiling...")
+    initial = {s.knob: s.init for s in specs}
+    # the held-out simulator: traced now, compiled on a background thread while training
+    # compiles and runs
+    held = _held_out_set(P, ahead=initial)
     t0 = time.perf_counter()
-    nums0 = _nums(P, 1e300, 1.0)
-    _, (_, J0, _) = tn.loss(tn.init().z, key, tu.Data(base_arr, nums0, P["lo"], P["hi"]))
+    data0 = tu.Data(base_arr, _nums(P, 1e300, 1.0), P["lo"], P["hi"])
+    # the training step (the largest program) traced now and compiled on a background thread
+    # while the loss of the initial values is traced, compiled and run here
+    step = compile_ahead(tn.step.lower(tn.init(), key, data0))
+    _, (_, J0, _) = tn.loss(tn.init().z, key, data0)
     cap, tau = _scales(st, J0)
     data = tu.Data(base_arr, _nums(P, cap, tau), P["lo"], P["hi"])
+    tn = tn._replace(step=step.result())
     z, hist = tu.run(tn, data, key, steps, fresh=st["fresh"], log_every=st["log_every"])
     wall = time.perf_counter() - t0
     # Training objective at the end on the step-0 scenarios (CRN), comparable to hist[0].
     obj_end = float(tn.loss(z, key, data)[0])
     final = tn.values(z)
-    initial = {s.knob: s.init for s in specs}
     log(f"[tune] done in {wall:.1f} s; objective on the first batch {hist['loss'][0]:.5g} -> "
         f"{obj_end:.5g}; " + ", ".join(f"{k}: {initial[k]:.5g} -> {v:.5g}"
                                        for k, v in final.items()))
@@ -781,7 +806,7 @@ def run_tune(spec: TuneSpec, out_dir, *, names: Mapping | None = None,
     (out / "history.json").write_text(json.dumps(hist, indent=1))
 
     # Held-out Monte-Carlo set, at the evaluation step (may be finer than the training one).
-    before, after = _held_out(P, [initial, final], log)
+    before, after = _held_out(P, [initial, final], log, held)
     alpha = st["alpha"]
     summ = (tu.summarise(before, alpha), tu.summarise(after, alpha))
     ev = P["eval"]
