@@ -190,17 +190,7 @@ class Batched:
                 return wrap(lowered.compile())
 
             def compile_ahead(self) -> Future:
-                done: Future = Future()
-                inner = compile_ahead(lowered)
-
-                def hand_over(f):
-                    try:
-                        done.set_result(wrap(f.result()))
-                    except BaseException as err:  # noqa: BLE001 - the caller's result() raises it
-                        done.set_exception(err)
-
-                inner.add_done_callback(hand_over)
-                return done
+                return compile_ahead(self)  # the module's function: self.compile() there
 
         return _Lowered()
 
