@@ -121,6 +121,7 @@ def _mesh_of(devices) -> Mesh | None:
 # ------------------------------------------------------------------------------------------
 
 _POOL: ThreadPoolExecutor | None = None
+_POOL_PID = 0  # the process that made the pool (a forked child has none of its threads)
 _POOL_LOCK = threading.Lock()
 
 
@@ -130,11 +131,12 @@ def compile_ahead(lowered) -> Future:
     the compiled program, or raises what the compile raised). Tracing and lowering stay on the
     caller's thread, under its JAX settings; only XLA's compile, which runs without holding
     Python's lock, moves. At most as many compiles run at once as there are CPU cores."""
-    global _POOL
+    global _POOL, _POOL_PID
     with _POOL_LOCK:
-        if _POOL is None:
+        if _POOL is None or _POOL_PID != os.getpid():
             _POOL = ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1),
                                        thread_name_prefix="fpjax-compile")
+            _POOL_PID = os.getpid()
     return _POOL.submit(lowered.compile)
 
 
