@@ -25,6 +25,7 @@ every process's devices.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -138,6 +139,19 @@ def compile_ahead(lowered) -> Future:
                                        thread_name_prefix="fpjax-compile")
             _POOL_PID = os.getpid()
     return _POOL.submit(lowered.compile)
+
+
+@contextlib.contextmanager
+def cancel_on_error(futures):
+    """On an exception (or Ctrl-C) in the block, cancel the compiles in ``futures`` that have
+    not started, so that leaving does not wait for them (one already running finishes)."""
+    try:
+        yield
+    except BaseException:
+        for f in futures:
+            if isinstance(f, Future):
+                f.cancel()
+        raise
 
 
 class Batched:
@@ -274,6 +288,6 @@ def concat(results):
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *results)
 
 
-__all__ = ["AXIS", "Batched", "batch_size", "compile_ahead", "concat", "cut_rows", "global_mesh",
-           "local_mesh", "pad_rows", "run_in_chunks", "shard", "simulator", "take_rows", "to_numpy",
+__all__ = ["AXIS", "Batched", "batch_size", "cancel_on_error", "compile_ahead", "concat",
+           "cut_rows", "global_mesh", "local_mesh", "pad_rows", "run_in_chunks", "shard", "simulator", "take_rows", "to_numpy",
            "vmapped"]

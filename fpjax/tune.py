@@ -539,11 +539,13 @@ def tuner(prob: Problem, optimizer) -> Tuner:
 
 
 def run(tn: Tuner, data: Data, key, steps: int, *, fresh: bool = True, log_every: int = 0,
-        callback=None):
-    """Host loop: ``steps`` updates; returns (final z, history dict of lists)."""
+        callback=None, t0: float | None = None):
+    """Host loop: ``steps`` updates; returns (final z, history dict of lists). ``hist["wall"]``
+    counts from ``t0`` (a ``time.perf_counter()`` value; default: this call), so it includes
+    the first step's compile, or the wait for a step compiled ahead."""
     st = tn.init()
     hist = {"step": [], "loss": [], "wall": [], "n_diverged": [], "values": []}
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() if t0 is None else t0
     for i in range(steps):
         k = jax.random.fold_in(key, i) if fresh else key
         st, info = tn.step(st, k, data)
@@ -579,11 +581,14 @@ def evaluate(system, T: float, base: Mapping, sampled: Mapping, tuned: Mapping, 
     params = build_batch(base, sampled, tuned, dtype, make_batch)
     key = ("eval", id(system), float(T), cost)
     cache = fn_cache if fn_cache is not None else {}
-    if key not in cache:
-        cache[key] = _eval_program(system, T)
-    if isinstance(cache[key], Future):  # compiled ahead (evaluate_ahead)
-        cache[key] = cache[key].result()
-    outs = run_in_chunks(cache[key], params, chunk)
+    ahead = _ahead_key(key, params, chunk)
+    if ahead in cache:  # compiled ahead for exactly these shapes (evaluate_ahead)
+        if isinstance(cache[ahead], Future):
+            cache[ahead] = cache[ahead].result()
+        fn = cache[ahead]
+    else:
+        fn = cache.setdefault(key, _eval_program(system, T))
+    outs = run_in_chunks(fn, params, chunk)
     metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *[o[0] for o in outs])
     acc = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *[o[1] for o in outs])
     J = np.asarray(tracking_cost(acc, T, cost))
@@ -615,10 +620,20 @@ def evaluate_ahead(system, T: float, base: Mapping, sampled: Mapping, tuned: Map
     tuned = {k: jnp.asarray(v, dtype) for k, v in tuned.items()}
     params = build_batch(base, sampled, tuned, dtype, make_batch)
     c = max(1, min(int(chunk), batch_size(params)))  # run_in_chunks' chunk shape
-    key = ("eval", id(system), float(T), cost)
-    if key not in fn_cache:
-        fn_cache[key] = compile_ahead(_eval_program(system, T).lower(take_rows(params, 0, c,
-                                                                               c)))
+    ahead = _ahead_key(("eval", id(system), float(T), cost), params, chunk)
+    if ahead not in fn_cache:
+        fn_cache[ahead] = compile_ahead(_eval_program(system, T).lower(
+            take_rows(params, 0, c, c)))
+
+
+def _ahead_key(key, params, chunk: int):
+    """``key`` with the shapes of the chunks :func:`run_in_chunks` will call with: a program
+    compiled ahead runs only calls of exactly those shapes (any other falls back to the jitted
+    program, which compiles for them)."""
+    c = max(1, min(int(chunk), batch_size(params)))
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    return key + ("ahead", c, str(tree),
+                  tuple((np.shape(x)[1:], str(jnp.result_type(x))) for x in leaves))
 
 
 def summarise(ev: Mapping, alpha: float) -> dict:

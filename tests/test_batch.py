@@ -1,14 +1,17 @@
 """The batch layer's compile-ahead path: the Future's program is the one ``.compile()`` gives
-(same results, bit for bit), an error while compiling reaches ``result()``, and tracing stays
-on the caller's thread (so under its thread-local JAX settings)."""
+(same results, bit for bit), an error while compiling reaches ``result()``, tracing stays on the
+caller's thread (so under its thread-local JAX settings), and an error in the caller drops the
+compiles not started."""
+import os
 import threading
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fpjax.batch import Batched, compile_ahead
+from fpjax.batch import Batched, cancel_on_error, compile_ahead
 
 
 def _many(c):
@@ -43,12 +46,36 @@ def test_compile_ahead_hands_over_the_compile_error_and_traces_here():
         fut.result()
     assert seen and seen[0].startswith("fpjax-compile")  # XLA's part ran in the background
 
+    # Batched.lower traces where it is called (here: a thread of the test's own), and only the
+    # compile goes to the pool
     traced = []
 
-    def f(x):
-        traced.append(threading.current_thread() is threading.main_thread())
-        return x * 2
+    def many(c):
+        traced.append(threading.current_thread().name)
+        return {"y": c["x"] * 2}
 
-    prog = compile_ahead(jax.jit(f).lower(jnp.arange(3.0)))
-    np.testing.assert_array_equal(prog.result()(jnp.arange(3.0)), [0.0, 2.0, 4.0])
-    assert traced == [True]
+    got = {}
+    caller = threading.Thread(target=lambda: got.update(
+        fut=Batched(many).lower({"x": jnp.arange(3.0)}).compile_ahead()), name="the-caller")
+    caller.start()
+    caller.join()
+    assert traced == ["the-caller"]
+    np.testing.assert_array_equal(got["fut"].result()({"x": jnp.arange(3.0)})["y"],
+                                  [0.0, 2.0, 4.0])
+
+
+def test_an_error_cancels_the_compiles_not_started():
+    """Leaving a block on an error does not wait for the queued compiles: those not started are
+    cancelled (one already running finishes)."""
+    class Slow:
+        def compile(self):
+            time.sleep(0.3)
+            return "done"
+
+    futs = []
+    with pytest.raises(KeyboardInterrupt):
+        with cancel_on_error(futs):
+            futs.extend(compile_ahead(Slow()) for _ in range(4 * (os.cpu_count() or 1)))
+            raise KeyboardInterrupt
+    assert any(f.cancelled() for f in futs)
+    assert all(f.cancelled() or f.result() == "done" for f in futs)

@@ -82,13 +82,24 @@ def test_recorded_trajectories_compiled_ahead_equal_the_inline_recording(tmp_pat
     the recorded rows are bit for bit those of the program compiled where it is used."""
     from fpjax.studies.sweep import run as runner
 
+    class Taken:  # the Future of the program compiled ahead, counting who takes its result
+        def __init__(self, fut):
+            self.fut, self.taken = fut, 0
+
+        def result(self):
+            self.taken += 1
+            return self.fut.result()
+
+        def cancel(self):
+            return self.fut.cancel()
+
     made = []
     real = runner._trajectory_program
     monkeypatch.setattr(runner, "_trajectory_program",
-                        lambda *a: made.append(1) or real(*a))
+                        lambda *a: made.append(Taken(real(*a))) or made[-1])
     sp = spec(report={"enabled": False, "trajectories": 3})
     run_sweep(sp, tmp_path / "ahead", progress=False, log=None)
-    assert made == [1]
+    assert len(made) == 1 and made[0].taken == 1  # the recording ran on that program
     p = plan_sweep(sp, log=lambda m: None)
     table = tables.read_table(tmp_path / "ahead")
     (tmp_path / "inline").mkdir()

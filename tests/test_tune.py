@@ -164,6 +164,13 @@ def test_held_out_simulator_compiled_ahead_gives_the_same_metrics():
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert not np.array_equal(ahead[0]["cost"], ahead[1]["cost"])
+    # other shapes through the same cache (another chunk, fewer scenarios): the jitted program
+    other = tu.evaluate(system, 4.0, _base(), cols, sets[0], chunk=2, fn_cache=cache)
+    np.testing.assert_array_equal(other["cost"], ahead[0]["cost"])
+    few = {k: v[:3] for k, v in cols.items()}
+    np.testing.assert_array_equal(
+        tu.evaluate(system, 4.0, _base(), few, sets[0], chunk=4, fn_cache=cache)["cost"],
+        tu.evaluate(system, 4.0, _base(), few, sets[0], chunk=4)["cost"])
 
 
 def test_reparameterisations():

@@ -322,7 +322,7 @@ def run_experiment(settings, outdir=None, *, names: Mapping | None = None, log=p
     ``log`` gets one line per run, ``note`` the notices (a growth rate not measured)."""
     import jax
 
-    from fpjax.batch import compile_ahead
+    from fpjax.batch import cancel_on_error, compile_ahead
 
     spec = as_spec(settings)
     fam, runs, st = prepare(spec, names, note)
@@ -332,28 +332,31 @@ def run_experiment(settings, outdir=None, *, names: Mapping | None = None, log=p
     # one program per structure (and shapes), reused across variants: every program is traced
     # here first, in order, and XLA compiles them on background threads meanwhile, so the runs
     # below wait only for what is still compiling
-    programs, keys = {}, []
-    for run in runs:
-        leaves, tree = jax.tree_util.tree_flatten(run["params"])
-        key = (run["scheme"], tuple(sorted((k, str(v)) for k, v in run["structure"].items())),
-               str(run["stability"]), str(tree), tuple(str(jax.typeof(x)) for x in leaves))
-        keys.append(key)
-        if key not in programs:
-            system = run["family"].system(run["scheme"], run["structure"])
-            fn = jax.jit(lambda p, system=system, rf=run["family"], s=run["stability"]:
-                         rf.simulate(system, p, T, record_every=rec, stability=s))
-            programs[key] = (system, compile_ahead(fn.trace(run["params"]).lower()))
-    for run, key in zip(runs, keys):
-        system, program = programs[key]
-        fn = program.result()
-        t0 = time.perf_counter()
-        res = jax.block_until_ready(fn(run["params"]))
-        wall = time.perf_counter() - t0
-        entry = writer.entry(run, res, system, st)
-        entry["wall_s"] = round(wall, 3)
-        entries.append(entry)
-        log(writer.line(entry))
-        traces.append(res.trace)
+    programs, keys, pending = {}, [], []
+    with cancel_on_error(pending):  # an error, or Ctrl-C: the compiles not started are dropped
+        for run in runs:
+            leaves, tree = jax.tree_util.tree_flatten(run["params"])
+            key = (run["scheme"],
+                   tuple(sorted((k, str(v)) for k, v in run["structure"].items())),
+                   str(run["stability"]), str(tree), tuple(str(jax.typeof(x)) for x in leaves))
+            keys.append(key)
+            if key not in programs:
+                system = run["family"].system(run["scheme"], run["structure"])
+                fn = jax.jit(lambda p, system=system, rf=run["family"], s=run["stability"]:
+                             rf.simulate(system, p, T, record_every=rec, stability=s))
+                programs[key] = (system, compile_ahead(fn.trace(run["params"]).lower()))
+                pending.append(programs[key][1])
+        for run, key in zip(runs, keys):
+            system, program = programs[key]
+            fn = program.result()
+            t0 = time.perf_counter()
+            res = jax.block_until_ready(fn(run["params"]))
+            wall = time.perf_counter() - t0
+            entry = writer.entry(run, res, system, st)
+            entry["wall_s"] = round(wall, 3)
+            entries.append(entry)
+            log(writer.line(entry))
+            traces.append(res.trace)
     if outdir is not None:
         out = Path(outdir)
         out.mkdir(parents=True, exist_ok=True)

@@ -760,7 +760,7 @@ def run_tune(spec: TuneSpec, out_dir, *, names: Mapping | None = None,
     import jax
 
     from fpjax import tune as tu
-    from fpjax.batch import compile_ahead
+    from fpjax.batch import cancel_on_error, compile_ahead
 
     P = prepare(spec, names)
     st = P["settings"]
@@ -789,11 +789,14 @@ def run_tune(spec: TuneSpec, out_dir, *, names: Mapping | None = None,
     # the training step (the largest program) traced now and compiled on a background thread
     # while the loss of the initial values is traced, compiled and run here
     step = compile_ahead(tn.step.lower(tn.init(), key, data0))
-    _, (_, J0, _) = tn.loss(tn.init().z, key, data0)
-    cap, tau = _scales(st, J0)
-    data = tu.Data(base_arr, _nums(P, cap, tau), P["lo"], P["hi"])
-    tn = tn._replace(step=step.result())
-    z, hist = tu.run(tn, data, key, steps, fresh=st["fresh"], log_every=st["log_every"])
+    with cancel_on_error([step, *held["cache"].values()]):
+        _, (_, J0, _) = tn.loss(tn.init().z, key, data0)
+        cap, tau = _scales(st, J0)
+        data = tu.Data(base_arr, _nums(P, cap, tau), P["lo"], P["hi"])
+        t_train = time.perf_counter()  # the history's clock: the step's compile (or the rest
+        tn = tn._replace(step=step.result())  # of it) is in its first entry, as before
+        z, hist = tu.run(tn, data, key, steps, fresh=st["fresh"], log_every=st["log_every"],
+                         t0=t_train)
     wall = time.perf_counter() - t0
     # Training objective at the end on the step-0 scenarios (CRN), comparable to hist[0].
     obj_end = float(tn.loss(z, key, data)[0])

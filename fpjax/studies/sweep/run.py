@@ -11,7 +11,7 @@ import jax
 import numpy as np
 
 from fpjax import store as st
-from fpjax.batch import Batched
+from fpjax.batch import Batched, cancel_on_error
 from fpjax.simulate import ESTIMATOR_METRIC_NAMES, METRIC_NAMES
 from fpjax.studies.sweep import axes as sw
 from fpjax.studies.sweep import tables
@@ -116,8 +116,9 @@ def _run_and_assemble(p, out: Path, store, part, steal, progress, log) -> dict:
         return compiled
 
     t0 = time.perf_counter()
-    n_done = store.run(fn, cols, chunk, p["fingerprint"], part=part, steal=steal,
-                       progress=progress, prepare=compile_once, stats=timing)
+    with cancel_on_error(ahead.values()):  # a failure or Ctrl-C: the recording's compile dropped
+        n_done = store.run(fn, cols, chunk, p["fingerprint"], part=part, steal=steal,
+                           progress=progress, prepare=compile_once, stats=timing)
     wall = time.perf_counter() - t0
     run_s = wall - timing.get("compile_s", 0.0)
     total = -(-dsg.n // chunk)
@@ -171,6 +172,7 @@ def _assemble(p, out: Path, raw: dict, timing: dict, wall: float, run_s: float, 
                "wall_s_this_run": round(wall, 3),
                "compile_s": round(timing.get("compile_s", 0.0), 3), "steps": steps,
                "scenario_steps": int(dsg.n) * steps}
+    # (the chunks' rate; with trajectories recorded, their program compiled beside the chunks)
     if timing.get("ran_scenarios") and run_s > 0:
         summary["scenarios_this_run"] = int(timing["ran_scenarios"])
         summary["scenario_steps_per_s_this_run"] = float(
