@@ -131,11 +131,16 @@ def compile_ahead(lowered) -> Future:
     on a background thread; returns its :class:`concurrent.futures.Future` (``.result()`` is
     the compiled program, or raises what the compile raised). Tracing and lowering stay on the
     caller's thread, under its JAX settings; only XLA's compile, which runs without holding
-    Python's lock, moves. At most as many compiles run at once as there are CPU cores."""
+    Python's lock, moves (a compile-time setting made for the caller's thread alone, such as a
+    ``with jax.log_compiles():`` block, does not reach it: set those with
+    ``jax.config.update``). At most as many compiles run at once as this process may use CPU
+    cores."""
     global _POOL, _POOL_PID
     with _POOL_LOCK:
         if _POOL is None or _POOL_PID != os.getpid():
-            _POOL = ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1),
+            cores = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                     else os.cpu_count() or 1)
+            _POOL = ThreadPoolExecutor(max_workers=max(1, cores),
                                        thread_name_prefix="fpjax-compile")
             _POOL_PID = os.getpid()
     return _POOL.submit(lowered.compile)

@@ -657,6 +657,7 @@ def _held_out_set(P, ahead=None) -> dict:
     compiled simulator; with ``ahead`` (a set of knob values) that simulator is traced now and
     compiled on a background thread (:func:`fpjax.tune.evaluate_ahead`)."""
     import jax
+    import jax.numpy as jnp
 
     from fpjax import tune as tu
 
@@ -667,7 +668,11 @@ def _held_out_set(P, ahead=None) -> dict:
                                       P["lo"], P["hi"], dtype),
             "base": tu.base_arrays(P["base"], dtype), "cache": {},
             "extra": {} if P["make_batch"] is None else {"make_batch": P["make_batch"]}}
-    if ahead is not None:
+    if ahead is not None:  # its values checked as the evaluation will check them
+        build = P["make_batch"] or P["family"].make_batch
+        P["family"].check_params(build({**held["base"], **held["cols"],
+                                        **{k: jnp.asarray(v, dtype) for k, v in ahead.items()}},
+                                       dtype), es, P["scheme"], batched=True)
         tu.evaluate_ahead(held["system"], ev["T"], held["base"], held["cols"], ahead,
                           chunk=ev["chunk"], dtype=dtype, cost=P["settings"]["cost"],
                           fn_cache=held["cache"], **held["extra"])
