@@ -619,18 +619,23 @@ def evaluate_ahead(system, T: float, base: Mapping, sampled: Mapping, tuned: Map
     shapes) waits only for what is still compiling."""
     tuned = {k: jnp.asarray(v, dtype) for k, v in tuned.items()}
     params = build_batch(base, sampled, tuned, dtype, make_batch)
-    c = max(1, min(int(chunk), batch_size(params)))  # run_in_chunks' chunk shape
     ahead = _ahead_key(("eval", id(system), float(T), cost), params, chunk)
     if ahead not in fn_cache:
+        c = _chunk_rows(params, chunk)
         fn_cache[ahead] = compile_ahead(_eval_program(system, T).lower(
             take_rows(params, 0, c, c)))
+
+
+def _chunk_rows(params, chunk: int) -> int:
+    """The rows of each call :func:`run_in_chunks` makes."""
+    return max(1, min(int(chunk), batch_size(params)))
 
 
 def _ahead_key(key, params, chunk: int):
     """``key`` with the shapes of the chunks :func:`run_in_chunks` will call with: a program
     compiled ahead runs only calls of exactly those shapes (any other falls back to the jitted
     program, which compiles for them)."""
-    c = max(1, min(int(chunk), batch_size(params)))
+    c = _chunk_rows(params, chunk)
     leaves, tree = jax.tree_util.tree_flatten(params)
     return key + ("ahead", c, str(tree),
                   tuple((np.shape(x)[1:], str(jnp.result_type(x))) for x in leaves))

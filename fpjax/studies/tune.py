@@ -657,7 +657,6 @@ def _held_out_set(P, ahead=None) -> dict:
     compiled simulator; with ``ahead`` (a set of knob values) that simulator is traced now and
     compiled on a background thread (:func:`fpjax.tune.evaluate_ahead`)."""
     import jax
-    import jax.numpy as jnp
 
     from fpjax import tune as tu
 
@@ -669,32 +668,34 @@ def _held_out_set(P, ahead=None) -> dict:
             "base": tu.base_arrays(P["base"], dtype), "cache": {},
             "extra": {} if P["make_batch"] is None else {"make_batch": P["make_batch"]}}
     if ahead is not None:  # its values checked as the evaluation will check them
-        build = P["make_batch"] or P["family"].make_batch
-        P["family"].check_params(build({**held["base"], **held["cols"],
-                                        **{k: jnp.asarray(v, dtype) for k, v in ahead.items()}},
-                                       dtype), es, P["scheme"], batched=True)
+        _check_held_out(P, held, ahead)
         tu.evaluate_ahead(held["system"], ev["T"], held["base"], held["cols"], ahead,
                           chunk=ev["chunk"], dtype=dtype, cost=P["settings"]["cost"],
                           fn_cache=held["cache"], **held["extra"])
     return held
 
 
+def _check_held_out(P, held, vals) -> None:
+    """The family's check of the held-out set's params with the tuned knobs at ``vals``."""
+    import jax.numpy as jnp
+
+    dtype = P["dtype"]
+    build = P["make_batch"] or P["family"].make_batch
+    P["family"].check_params(build({**held["base"], **held["cols"],
+                                    **{k: jnp.asarray(v, dtype) for k, v in vals.items()}},
+                                   dtype), held["structure"], P["scheme"], batched=True)
+
+
 def _held_out(P, value_sets, log=None, held=None):
     """Per-scenario metrics of each set of knob values on the held-out set (one compiled
     simulator for all; ``held``: :func:`_held_out_set`'s, made earlier)."""
-    import jax.numpy as jnp
-
     from fpjax import tune as tu
 
     st, ev, dtype = P["settings"], P["eval"], P["dtype"]
     held = held if held is not None else _held_out_set(P)
-    family, es = P["family"], held["structure"]
     system, cols, base = held["system"], held["cols"], held["base"]
-    build = P["make_batch"] or family.make_batch
     for vals in value_sets:
-        family.check_params(build({**base, **cols, **{k: jnp.asarray(v, dtype)
-                                                      for k, v in vals.items()}}, dtype),
-                            es, P["scheme"], batched=True)
+        _check_held_out(P, held, vals)
     t0 = time.perf_counter()
     out = [tu.evaluate(system, ev["T"], base, cols, vals, chunk=ev["chunk"], dtype=dtype,
                        cost=st["cost"], fn_cache=held["cache"], **held["extra"])
