@@ -34,6 +34,19 @@ if "xla_cpu_parallel_codegen_split_count" not in os.environ.get("XLA_FLAGS", "")
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                                + " --xla_cpu_parallel_codegen_split_count=1").strip()
 
+# The suite's build: XLA compiles every program without LLVM's optimisation passes (unless
+# XLA_FLAGS already chooses a level, e.g. ``--xla_backend_optimization_level=3`` for the
+# default build). The suite is mostly compiling small loops, and these compile about three
+# times faster; the machine code is slower to run and rounds differently in the last bits
+# (contracted multiply-adds, vectorised loops), never by more than the tests' tolerances.
+# What the suite checks are the equations, the oracles and the exactness properties, which hold
+# in either build; test_build.py checks the default build against this one to round-off, and
+# the tests that are about the user's default build (the compilation cache's threshold) run
+# their subprocess with it (the ``default_build_env`` fixture).
+SUITE_BUILD_FLAG = "--xla_backend_optimization_level=0"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + SUITE_BUILD_FLAG).strip()
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
@@ -52,6 +65,22 @@ def _strict_rank_promotion(request):
 def pytest_configure(config):
     config.addinivalue_line("markers", "loose_promotion: run without rank-promotion errors")
     config.addinivalue_line("markers", "slow: longer end-to-end runs")
+
+
+@pytest.fixture
+def default_build_env():
+    """``env(base=None) -> dict``: a copy of ``base`` (default: this process's environment)
+    whose ``XLA_FLAGS`` no longer chooses the suite's build (conftest's SUITE_BUILD_FLAG), for
+    a subprocess that runs what a user runs."""
+    import re
+
+    def env(base=None):
+        out = dict(os.environ if base is None else base)
+        flags = re.sub(r"--xla_backend_optimization_level=\S*", "", out.get("XLA_FLAGS", ""))
+        out["XLA_FLAGS"] = " ".join(flags.split())
+        return out
+
+    return env
 
 
 @pytest.fixture

@@ -60,8 +60,8 @@ else:
 """
 
 
-def _drive(tmp, cache_root, *args, threshold=None):
-    env = dict(os.environ, FPJAX_CACHE_DIR=str(cache_root),
+def _drive(tmp, cache_root, *args, threshold=None, base=None):
+    env = dict(os.environ if base is None else base, FPJAX_CACHE_DIR=str(cache_root),
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     env.pop("FPJAX_CACHE", None)
     env.pop("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", None)  # fpjax's default threshold
@@ -87,11 +87,14 @@ def restore_cache():
 
 
 @pytest.mark.slow
-def test_second_identical_fpjax_sim_in_a_fresh_process_compiles_nothing_it_wrote(tmp_path):
+def test_second_identical_fpjax_sim_in_a_fresh_process_compiles_nothing_it_wrote(
+        tmp_path, default_build_env):
+    # fpjax's own threshold, so the user's build (the suite's compiles are faster than it)
     root = tmp_path / "cache"
     argv = ["controller=pi", "T=2", "plots=false", "record_every=0",
             f"hydra.run.dir={tmp_path / 'run'}"]
-    first = _drive(tmp_path, root, *argv)
+    base = default_build_env()
+    first = _drive(tmp_path, root, *argv, base=base)
     assert first["dir"] == str(root / cache.version_key())
     assert first["written"] > 0 and first["hit"] == []
     entries = _files(first["dir"])                   # one file per program: <key>-cache
@@ -101,7 +104,7 @@ def test_second_identical_fpjax_sim_in_a_fresh_process_compiles_nothing_it_wrote
     # the simulation: the largest program (the scan over the horizon)
     sim = max(Path(first["dir"]).glob("*-cache"), key=lambda p: p.stat().st_size).name[:-6]
 
-    second = _drive(tmp_path, root, *argv)
+    second = _drive(tmp_path, root, *argv, base=base)
     assert sim in second["hit"] and sim not in second["miss"]
     assert written <= set(second["hit"])             # every kept program was reused
     assert not written & set(second["miss"])

@@ -168,8 +168,11 @@ def test_too_few_candidates_are_refused():
 def test_state_space_plant_open_loop_converges_under_uncertainty():
     """The bank for any (n, m), driven open loop: a 2-state plant (A+ΔA, B+ΔB, d), a
     persistently exciting input (random steps every 0.5 s), delay 0.30 s, ĥ(0) = 0.10 s,
-    nominal model 25 % off: after 10 s ĥ stays within one grid step (dt here) of h, its median
-    within 1 %."""
+    nominal model 25 % off: after 15 s ĥ stays within one grid step (dt here) of h, its median
+    within 1 %, for the measured states as they are and for seven copies perturbed at round-off
+    (relative 1e-15). When it locks on depends on the last bits: the estimator's gates (the fit
+    and the switch, thresholds on windowed errors) make the same data lock on after 6.8 s in
+    some builds and perturbations and after 13.3 s in others."""
     import jax.numpy as jnp
     import scipy.linalg
 
@@ -187,20 +190,23 @@ def test_state_space_plant_open_loop_converges_under_uncertainty():
     for k in range(K - 1):
         ud = u[k - N_true] if k >= N_true else np.zeros(1)
         x[k + 1] = Phi @ x[k] + Gam @ (Bt @ ud + d)
+    X = np.stack([x] + [x * (1.0 + 1e-15 * rng.standard_normal(x.shape)) for _ in range(7)])
     est = estimator("bank", 2, 1, dt, cap, candidates=CAND)
     ep = estimator_params(h_min=0.0, h_max=1.0)
     c = est.discretise(ep, ModelParams(jnp.asarray(A0), jnp.asarray(B0), jnp.asarray(0.1)))
-    s = est.init(c, jnp.asarray(x[0]), jnp.zeros((1,)))
 
     def body(s, inp):
         k, xk, up = inp
         s, hh = est.step(c, s, (k, xk, up, 0.0))
         return s, hh
 
-    uprev = np.concatenate([np.zeros((1, 1)), u[:-1]])
-    _, hh = jax.jit(lambda s: jax.lax.scan(body, s, (jnp.arange(K), jnp.asarray(x),
-                                                     jnp.asarray(uprev))))(s)
-    hh = np.asarray(hh)
-    assert hh[0] == 0.1
-    np.testing.assert_allclose(hh[500:], N_true * dt, rtol=0, atol=dt)
-    assert abs(np.median(hh[500:]) - N_true * dt) < 0.01 * N_true * dt
+    uprev = jnp.asarray(np.concatenate([np.zeros((1, 1)), u[:-1]]))
+
+    def run(xs):
+        s = est.init(c, xs[0], jnp.zeros((1,)))
+        return jax.lax.scan(body, s, (jnp.arange(K), xs, uprev))[1]
+
+    hh = np.asarray(jax.jit(jax.vmap(run))(jnp.asarray(X)))
+    assert np.all(hh[:, 0] == 0.1)
+    np.testing.assert_allclose(hh[:, 750:], N_true * dt, rtol=0, atol=dt)
+    assert np.all(np.abs(np.median(hh[:, 750:], axis=1) - N_true * dt) < 0.01 * N_true * dt)

@@ -26,6 +26,7 @@ hydra:
     env_set:
       XLA_PYTHON_CLIENT_PREALLOCATE: "false"
       XLA_PYTHON_CLIENT_MEM_FRACTION: "0.9"
-      # the task's cores, not the login node's (fpjax-sweep's own count happens where it is
-      # launched); see fpjax_joblib.yaml for the scheduler flag
-      XLA_FLAGS: --xla_force_host_platform_device_count=${hydra.launcher.cpus_per_task} --xla_cpu_enable_concurrency_optimized_scheduler=false
+      # the caller's flags, then the task's cores, not the login node's (fpjax-sweep's own
+      # count happens where it is launched; of a flag given twice XLA takes the last); see
+      # fpjax_joblib.yaml for the scheduler flag
+      XLA_FLAGS: ${oc.env:XLA_FLAGS,""} --xla_force_host_platform_device_count=${hydra.launcher.cpus_per_task} --xla_cpu_enable_concurrency_optimized_scheduler=false
