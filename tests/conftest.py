@@ -18,8 +18,9 @@ if not os.environ.get("FPJAX_TEST_CACHE_DIR"):
     atexit.register(shutil.rmtree, _cache_root, True)
 os.environ["FPJAX_CACHE_DIR"] = os.environ["FPJAX_TEST_CACHE_DIR"]
 os.environ.pop("FPJAX_CACHE", None)
-# small loops recur across tests and subprocesses: keep every program that took 0.1 s or more
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+# small loops recur across tests and subprocesses: keep every program that took 0.02 s or more
+# (the suite's build below compiles a small loop in a few hundredths of a second)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.02")
 
 os.environ.setdefault("FPJAX_X64", "1")
 if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ.get("XLA_FLAGS", ""):

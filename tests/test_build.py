@@ -3,8 +3,8 @@
 ``tests/conftest.py`` compiles the suite's programs without LLVM's optimisation passes
 (``--xla_backend_optimization_level=0``), which compile about three times faster. This test runs
 the same batch (every scheme on the seed's DC motor, delays that are stable and unstable, and
-the loop's spectrum for the proposed one) in a fresh process with the default build and checks
-that the two builds agree to round-off: the metrics of a 4-s run to 1e-12 relative (measured:
+the loop's spectrum for the proposed one) here and in a fresh process with the default build
+and checks that the two builds agree to round-off: the metrics of a 4-s run to 1e-12 relative (measured:
 1e-15 to 2e-14), σ and its frequency to 1e-9 1/s, the verdicts exactly."""
 import subprocess
 import sys
@@ -15,9 +15,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 SPECTRUM = ("proposed",)  # the spectrum's programs are the long compiles
-# run in either build: writes every scheme's metrics (and σ) to the .npz named by argv[1]
-SCRIPT = f"SPECTRUM = {SPECTRUM!r}\n" + r"""
-import os, sys
+# run in either build (in this process, and as a script in a fresh one): every scheme's
+# metrics (and σ) as a dict of arrays
+COMPUTE = f"SPECTRUM = {SPECTRUM!r}\n" + r"""
+import os
 import numpy as np
 import fpjax
 from fpjax.batch import simulator, stack, to_numpy
@@ -33,14 +34,14 @@ for scheme in ("pi", "fsa", "lechappe", "du", "proposed"):
     for name in ("rms_e_tail", "max_abs_e_tail", "iae", "ise") + (
             ("growth_rate", "growth_freq", "verdict") if spec else ()):
         out[f"{scheme}/{name}"] = np.asarray(getattr(met, name))
-np.savez(sys.argv[1], **out)
 """
 
 METRICS = ("rms_e_tail", "max_abs_e_tail", "iae", "ise")
 
 
-def _run(path, env):
-    r = subprocess.run([sys.executable, "-c", SCRIPT, str(path)], env=env, cwd=path.parent,
+def _fresh_process(path, env):
+    script = COMPUTE + "\nimport sys\nnp.savez(sys.argv[1], **out)\n"
+    r = subprocess.run([sys.executable, "-c", script, str(path)], env=env, cwd=path.parent,
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     return np.load(path)
@@ -50,8 +51,10 @@ def test_default_build_gives_the_suites_numbers_to_round_off(tmp_path, default_b
     import os
 
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    suite = _run(tmp_path / "suite.npz", env)
-    user = _run(tmp_path / "user.npz", default_build_env(env))
+    ns = {}
+    exec(COMPUTE, ns)  # the suite's build, in this process
+    suite = ns["out"]
+    user = _fresh_process(tmp_path / "user.npz", default_build_env(env))
     assert "xla_backend_optimization_level=0" in str(suite["flags"])
     assert "xla_backend_optimization_level" not in str(user["flags"])
     verdicts = set()
