@@ -34,7 +34,7 @@ if _HAS_YNN and "xla_cpu_experimental_ynn_fusion_type" not in _os.environ.get("X
 
 # XLA CPU's newer MLIR fusion emitters take about twice as long to compile fpjax's programs (the
 # discretisation's small matrix kernels, the loop's step) as its classic elemental emitters, and
-# run them no faster (benchmarks/RESULTS.md, Compile time); the classic ones are used unless
+# run them no faster (the project's benchmarks measure it); the classic ones are used unless
 # XLA_FLAGS already chooses (``--xla_cpu_use_fusion_emitters=true``). The two may round a
 # multiply-add differently (results agree to the last bits, not always bit for bit).
 if "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", ""):

@@ -31,7 +31,7 @@ _THETA13 = 5.371920351148152
 
 def _mm(a, b):
     """Product of two small matrices as one multiply-and-sum: XLA CPU runs a batched ``dot``
-    of tiny matrices one matrix at a time (~0.4 µs each), an elementwise kernel runs them all."""
+    of tiny matrices one matrix at a time, an elementwise kernel runs them all at once."""
     return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
 
 

@@ -50,6 +50,10 @@ def _fresh_process(path, env):
 def test_default_build_gives_the_suites_numbers_to_round_off(tmp_path, default_build_env):
     import os
 
+    import pytest
+
+    if "xla_backend_optimization_level=0" not in os.environ.get("XLA_FLAGS", ""):
+        pytest.skip("XLA_FLAGS chose another build for the suite: no second build to compare")
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     ns = {}
     exec(COMPUTE, ns)  # the suite's build, in this process
