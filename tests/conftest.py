@@ -39,7 +39,7 @@ if "xla_cpu_parallel_codegen_split_count" not in os.environ.get("XLA_FLAGS", "")
 # XLA_FLAGS already chooses a level, e.g. ``--xla_backend_optimization_level=3`` for the
 # default build). The suite is mostly compiling small loops, and these compile about three
 # times faster; the machine code is slower to run and rounds differently in the last bits
-# (contracted multiply-adds, vectorised loops), never by more than the tests' tolerances.
+# (the whole suite passes in either build).
 # What the suite checks are the equations, the oracles and the exactness properties, which hold
 # in either build; test_build.py checks the default build against this one to round-off, and
 # the tests that are about the user's default build (the compilation cache's threshold) run

@@ -4,8 +4,8 @@
 (``--xla_backend_optimization_level=0``), which compile about three times faster. This test runs
 the same batch (every scheme on the seed's DC motor, delays that are stable and unstable, and
 the loop's spectrum for the proposed one) here and in a fresh process with the default build
-and checks that the two builds agree to round-off: the metrics of a 4-s run to 1e-12 relative (measured:
-1e-15 to 2e-14), σ and its frequency to 1e-9 1/s, the verdicts exactly."""
+and checks that the two builds agree to round-off: the metrics of a 4-s run to 1e-12 relative
+(measured: 1e-15 to 2e-14), σ and its frequency to 1e-9 1/s, the verdicts exactly."""
 import subprocess
 import sys
 from pathlib import Path
