@@ -6,18 +6,21 @@ the same batch (every scheme on the seed's DC motor, delays that are stable and 
 the loop's spectrum for the proposed one) here and in a fresh process with the default build
 and checks that the two builds agree to round-off: the metrics of a 4-s run to 1e-12 relative
 (measured: 1e-15 to 2e-14), σ and its frequency to 1e-9 1/s, the verdicts exactly."""
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
+SCHEMES = ("pi", "fsa", "lechappe", "du", "proposed")
 SPECTRUM = ("proposed",)  # the spectrum's programs are the long compiles
 # run in either build (in this process, and as a script in a fresh one): every scheme's
 # metrics (and σ) as a dict of arrays
-COMPUTE = f"SPECTRUM = {SPECTRUM!r}\n" + r"""
+COMPUTE = f"SCHEMES = {SCHEMES!r}\nSPECTRUM = {SPECTRUM!r}\n" + r"""
 import os
 import numpy as np
 import fpjax
@@ -27,7 +30,7 @@ from fpjax.presets import dcmotor_params
 out = {"flags": np.asarray(os.environ.get("XLA_FLAGS", ""))}
 cells = [(h, r) for h in (0.4, 1.0, 1.4) for r in (1.0, 1.3)]
 P = stack([dcmotor_params(h=h, h_model=r * h, p0=2.0) for h, r in cells])
-for scheme in ("pi", "fsa", "lechappe", "du", "proposed"):
+for scheme in SCHEMES:
     loop = fpjax.closed_loop(scheme, n=1, m=1, dt=0.01, capacity=2 + 200, r=1)
     spec = scheme in SPECTRUM
     met = to_numpy(simulator(loop, 4.0, stability="spectrum" if spec else False)(P)[0])
@@ -48,10 +51,6 @@ def _fresh_process(path, env):
 
 
 def test_default_build_gives_the_suites_numbers_to_round_off(tmp_path, default_build_env):
-    import os
-
-    import pytest
-
     if "xla_backend_optimization_level=0" not in os.environ.get("XLA_FLAGS", ""):
         pytest.skip("XLA_FLAGS chose another build for the suite: no second build to compare")
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -62,7 +61,7 @@ def test_default_build_gives_the_suites_numbers_to_round_off(tmp_path, default_b
     assert "xla_backend_optimization_level=0" in str(suite["flags"])
     assert "xla_backend_optimization_level" not in str(user["flags"])
     verdicts = set()
-    for scheme in ("pi", "fsa", "lechappe", "du", "proposed"):
+    for scheme in SCHEMES:
         for name in METRICS:
             a, b = suite[f"{scheme}/{name}"], user[f"{scheme}/{name}"]
             assert np.all(np.isfinite(a)), (scheme, name)
