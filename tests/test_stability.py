@@ -180,21 +180,14 @@ def test_growth_rate_gradient_matches_finite_differences():
                         stability="trajectory").metrics.growth_rate
 
     nums = objective_nums(sigma_weight=10.0, sigma_margin=1.0)
-
-    def sig_and_term(kp):
-        s = sig(kp)
-        return jnp.stack([s, sigma_term(s, nums)])
-
-    @jax.jit
-    def value_and_jacobian(kp):  # one program: σ and the term, and d/dkp of both (reverse mode)
-        y, back = jax.vjp(sig_and_term, kp)
-        return y, jax.vmap(back)(jnp.eye(2))[0]
-
+    # one program: σ and d σ / d kp (reverse mode)
+    value_and_grad = jax.jit(jax.value_and_grad(sig))
     kp, e = 1.342e-3, 1e-6
-    _, (g, term) = value_and_jacobian(kp)
-    fd = (value_and_jacobian(kp * (1 + e))[0][0]
-          - value_and_jacobian(kp * (1 - e))[0][0]) / (2 * kp * e)
+    s, g = value_and_grad(kp)
+    fd = (value_and_grad(kp * (1 + e))[0] - value_and_grad(kp * (1 - e))[0]) / (2 * kp * e)
     np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
+    # the tuning term's gradient through σ (the chain rule at the measured σ)
+    term = jax.grad(lambda v: sigma_term(v, nums))(s) * g
     assert np.isfinite(float(term)) and float(term) != 0.0
 
 

@@ -343,13 +343,17 @@ def test_killed_sweep_resumes_to_the_uninterrupted_table(tmp_path):
     assert {p: p.stat().st_mtime_ns for p in killed.rglob("*") if p.is_file()} == before
 
 
-@pytest.mark.parametrize("override, words", [
+BAD_AXES = [
     ("sweep.axes={plant: {hh: {values: [1.0]}}}", ["plant.hh", "plant.h"]),
     ("sweep.axes={plant: {h: {linspace: [0.5, 2.5, 3]}}}", ["beyond the delay buffer", "h_max"]),
     ("sweep.axes={plant: {h: {values: []}}}", ["empty"]),
     ("sweep.axes={plant: {db_rel: {normal: [0.0, 0.0]}}}", ["std > 0"]),
-])
-def test_bad_input_clear_message_nothing_written(tmp_path, override, words):
+]
+
+
+def test_bad_input_the_cli_prints_a_clear_message_and_writes_nothing(tmp_path):
+    """fpjax-sweep as a process: exit status 2, the message, no traceback, no directory."""
+    override, words = BAD_AXES[0]
     out = tmp_path / "nothing" / "here"
     proc = subprocess.run([sys.executable, "-m", "fpjax.cli.sweep", override,
                            f"hydra.run.dir={out}"], env=ENV, capture_output=True, text=True,
@@ -360,3 +364,24 @@ def test_bad_input_clear_message_nothing_written(tmp_path, override, words):
         assert w in proc.stderr
     assert not (tmp_path / "nothing").exists()
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("override, words", BAD_AXES)
+def test_bad_input_clear_message_nothing_written(tmp_path, override, words):
+    """fpjax-sweep's execute in this process (what the CLI prints is the message checked
+    above): refused before anything is written."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from fpjax.cli.paths import config_dir
+    from fpjax.cli.sweep import execute
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=config_dir(), version_base=None):
+        cfg = compose("sweep", overrides=[override])
+    out = tmp_path / "nothing" / "here"
+    with pytest.raises(FpjaxInputError) as err:
+        execute(cfg, out, log=lambda *a, **k: None)
+    for w in words:
+        assert w in str(err.value)
+    assert not (tmp_path / "nothing").exists()

@@ -162,51 +162,32 @@ def test_proposed_tracks_figure_eight_far_better_than_baseline():
     assert np.all(np.asarray(mb.rms_e1_tail)[:2] < 0.1 * rb[:2])
 
 
-BATCH_SCRIPT = """
-import json, numpy as np
-from fpjax.families import uav as uav_family
-from fpjax.loops import uav as uav_model
-from fpjax.families.uav import make_batch as uav_make_batch
-from fpjax.batch import simulator as batch_simulator
-from fpjax.validate import capacity_for
-loop = uav_model.uav_loop("proposed", dt=0.01, capacity=capacity_for(2.0, 0.01))
-fn = batch_simulator(loop, 2.0, stability=False)
-hs = np.linspace(0.0, 1.5, 1000)
-m1 = fn(uav_make_batch({**uav_family.DEFAULTS, "plant.h": hs}))[0]
-m2 = fn(uav_make_batch({**uav_family.DEFAULTS, "plant.h": hs[::-1] * 0.9}))[0]
-one = fn(uav_make_batch({**uav_family.DEFAULTS, "plant.h": np.full(1000, hs[500] * 0.9)}))[0]
-print(json.dumps({"cache": fn._cache_size(), "iae1": np.asarray(m1.iae).tolist(),
-                  "iae2": np.asarray(m2.iae).tolist(), "one": np.asarray(one.iae)[0].tolist()}))
-"""
-
-
 @pytest.mark.slow
 def test_batch_of_1000_delays_is_one_program():
     """10^3 scenarios with different true (and model) delays: one compiled program, results
     differ per scenario, no recompilation for a second set of delays.
 
-    Runs in a subprocess with XLA CPU's concurrency-optimised scheduler off: with it on, a
-    10^3-scenario UAV batch sometimes deadlocks (all threads asleep in futex waits; see
-    benchmarks/RESULTS.md, "UAV (issue 5)"), and the flag must be set before JAX starts.
-    """
+    XLA CPU's concurrency-optimised scheduler, with which a 10^3-scenario UAV batch sometimes
+    deadlocked (all threads asleep in futex waits; benchmarks/RESULTS.md, "UAV (issue 5)"), is
+    off in every process that imports fpjax (``fpjax/__init__.py``, before JAX starts)."""
     import os
-    import subprocess
-    import sys
 
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "")
-                        + " --xla_cpu_enable_concurrency_optimized_scheduler=false").strip()
-    env["PYTHONPATH"] = os.pathsep.join([os.path.dirname(os.path.dirname(__file__)),
-                                         env.get("PYTHONPATH", "")])
-    out = subprocess.run([sys.executable, "-c", BATCH_SCRIPT], env=env, capture_output=True,
-                         text=True, timeout=240, check=True).stdout
-    res = json.loads(out.strip().splitlines()[-1])
-    assert res["cache"] == 1
-    iae = np.asarray(res["iae1"])
+    from fpjax.batch import simulator as batch_simulator
+
+    assert "--xla_cpu_enable_concurrency_optimized_scheduler=false" in os.environ["XLA_FLAGS"]
+    loop = uav_model.uav_loop("proposed", dt=0.01, capacity=capacity_for(2.0, 0.01))
+    fn = batch_simulator(loop, 2.0, stability=False)
+    hs = np.linspace(0.0, 1.5, 1000)
+    m1 = fn(uav_make_batch({**uav_family.DEFAULTS, "plant.h": hs}))[0]
+    m2 = fn(uav_make_batch({**uav_family.DEFAULTS, "plant.h": hs[::-1] * 0.9}))[0]
+    one = fn(uav_make_batch({**uav_family.DEFAULTS, "plant.h": np.full(1000, hs[500] * 0.9)}))[0]
+    assert fn._cache_size() == 1
+    iae = np.asarray(m1.iae)
     assert iae.shape == (1000, 3) and np.all(np.isfinite(iae))
     assert len(np.unique(np.round(iae[:, 0], 12))) > 900
     # entry 500 of the reversed second set has h = hs[500] * 0.9: same as a batch of only that h
-    np.testing.assert_allclose(np.asarray(res["iae2"])[::-1][500], res["one"], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(m2.iae)[::-1][500], np.asarray(one.iae)[0],
+                               rtol=1e-12)
 
 
 @pytest.mark.slow
