@@ -274,7 +274,7 @@ def _sweep(outdir, *extra, wait=True, devices=2):
                           timeout=300)
 
 
-def _execute(outdir, *extra):
+def _execute(outdir, *extra, base=ARGS):
     """fpjax-sweep's execute in this process (one XLA device); its log."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -284,7 +284,7 @@ def _execute(outdir, *extra):
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=config_dir(), version_base=None):
-        cfg = compose("sweep", overrides=[*ARGS, *extra])
+        cfg = compose("sweep", overrides=[*base, *extra])
     logs = []
     execute(cfg, Path(outdir), log=logs.append)
     return "\n".join(logs)
@@ -370,18 +370,9 @@ def test_bad_input_the_cli_prints_a_clear_message_and_writes_nothing(tmp_path):
 def test_bad_input_clear_message_nothing_written(tmp_path, override, words):
     """fpjax-sweep's execute in this process (what the CLI prints is the message checked
     above): refused before anything is written."""
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
-    from fpjax.cli.paths import config_dir
-    from fpjax.cli.sweep import execute
-
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=config_dir(), version_base=None):
-        cfg = compose("sweep", overrides=[override])
     out = tmp_path / "nothing" / "here"
     with pytest.raises(FpjaxInputError) as err:
-        execute(cfg, out, log=lambda *a, **k: None)
+        _execute(out, override, base=())
     for w in words:
         assert w in str(err.value)
     assert not (tmp_path / "nothing").exists()
