@@ -1,6 +1,5 @@
 """Growth rate σ, frequency ω and verdict (fpjax.stability) against analytic stability results."""
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.special import lambertw
