@@ -654,17 +654,47 @@ def _eig_host(H):
     return w.astype(np.complex128), v.astype(np.complex128)
 
 
+@jax.custom_batching.custom_vmap
+def _eig(A):
+    """``jnp.linalg.eig`` of one square matrix; under ``vmap`` one matrix after another
+    (``lax.map``) instead of one batched call. jaxlib's batched CPU eigensolver splits a batch
+    over the thread pool that XLA's host devices execute on and waits for the parts: with as many
+    devices as pool threads (a sweep on every core), every thread can be waiting for parts that
+    no free thread is left to run, and the program never returns (seen with 20 or more
+    scenarios per device). One matrix at a time is the same LAPACK call per matrix: the same
+    numbers bit for bit."""
+    w, v = jnp.linalg.eig(A)
+    return w, v
+
+
+@_eig.def_vmap
+def _eig_batched(axis_size, in_batched, A):
+    if not in_batched[0]:
+        return _eig(A), (False, False)
+    return jax.lax.map(_eig, A), (True, True)
+
+
+def _eig_each(A):
+    """:func:`_eig` over any leading batch shape, one matrix at a time."""
+    lead = A.shape[:-2]
+    if not lead:
+        return _eig(A)
+    w, v = jax.lax.map(_eig, A.reshape((-1,) + A.shape[-2:]))
+    return w.reshape(lead + w.shape[1:]), v.reshape(lead + v.shape[1:])
+
+
 def ritz(H):
     """Eigenvalues and unit eigenvectors of the square part of ``H`` (any batch shape). On the
     CPU backend by XLA's own LAPACK eigensolver (``jnp.linalg.eig``, inside the program: no
     host callback, which with several XLA host devices can hang in the BLAS library when the
-    devices call back at once); on other backends on the host (``numpy.linalg.eig`` through a
-    callback: every backend, any batch)."""
+    devices call back at once), one matrix at a time (:func:`_eig`: a batched call can hang
+    the same way); on other backends on the host (``numpy.linalg.eig`` through a callback:
+    every backend, any batch)."""
     m = H.shape[-1]
     Hs = H[..., :m, :]
     ctype = jnp.complex128 if H.dtype == jnp.float64 else jnp.complex64
     if jax.default_backend() == "cpu":
-        w, v = jnp.linalg.eig(Hs)
+        w, v = _eig_each(Hs)
         return w.astype(ctype), v.astype(ctype)
     shapes = (jax.ShapeDtypeStruct(Hs.shape[:-1], ctype), jax.ShapeDtypeStruct(Hs.shape, ctype))
     return jax.pure_callback(

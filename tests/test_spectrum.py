@@ -249,3 +249,24 @@ def test_block_lines_have_the_same_spectrum():
         out.append(jax.jit(jax.vmap(lambda p: spectrum(loop, p)))(P)[0])
     np.testing.assert_allclose(np.asarray(out[1].rate), np.asarray(out[0].rate), atol=1e-8)
     np.testing.assert_allclose(np.asarray(out[1].freq), np.asarray(out[0].freq), atol=1e-6)
+
+
+def test_ritz_values_come_from_one_eigensolver_call_per_matrix():
+    """Under vmap (and for a stacked batch) the Ritz values are LAPACK calls on one matrix each:
+    jaxlib's batched eigensolver splits a batch over the thread pool the host devices run on,
+    which hung with every device of a sweep in it at once (tests/test_parallel.py runs that).
+    The values are those of NumPy's eig, matrix by matrix."""
+    from fpjax.stability import ritz
+
+    rng = np.random.default_rng(3)
+    H = jnp.asarray(rng.normal(size=(6, 9, 8)))
+    for f in (jax.jit(jax.vmap(ritz)), jax.jit(ritz)):
+        hlo = f.lower(H).as_text()
+        calls = [ln for ln in hlo.splitlines() if "dgeev" in ln and "custom_call" in ln]
+        assert calls and all("tensor<8x8xf64>" in ln and "tensor<6x8x8xf64>" not in ln
+                             for ln in calls), calls
+        w, v = f(H)
+        for i in range(6):
+            wn = np.linalg.eigvals(np.asarray(H[i, :8, :]))
+            np.testing.assert_allclose(np.sort_complex(np.asarray(w[i])), np.sort_complex(wn),
+                                       rtol=1e-12, atol=1e-12)
