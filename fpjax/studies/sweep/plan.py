@@ -327,7 +327,9 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
         knob = next((k for k in vec if ax.name.startswith(k + ".")), ax.name)
         fam.table.check({knob: dsg.columns[ax.name]}, where=where)  # the values as drawn
     swept = {sw.DERIVED.get(ax.name, (ax.name,))[0] for ax in axes}
-    fam.check_used(cols, structure, [scheme], where=f" (in {n['axes']} or the base values)",
+    # a knob no axis sets is checked (and named in a refusal) by its one value, not its column
+    fam.check_used({k: base[k] if k in base and k not in swept else v for k, v in cols.items()},
+                   structure, [scheme], where=f" (in {n['axes']} or the base values)",
                    carried=tuple(k for k in spec.carried if k not in swept))
     cap = fam.capacity(structure)
     sw.check_delays(dsg, cols, dt=dt, capacity=cap)
