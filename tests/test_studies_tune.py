@@ -251,3 +251,25 @@ def test_family_capabilities_not_names_shape_the_tuning_study():
                            "controller.disturbance": "sanz"}}
         text = st.tuned_yaml(P, {"controller.p0": 3.0}, "test")
         assert ("override /plant: uav" in text) == (pinned == "uav"), text
+
+
+def test_tuned_config_pins_the_controller_settings_it_was_tuned_with():
+    """tuned.yaml carries the controller's other settings of the tuning run (tune.yaml's
+    observer pole p0 = 2, not the scheme config's own), those the loop reads: not p0 for a
+    scheme without a disturbance observer, not the finite-time gains with the linear
+    predictor, not the model delay, tuned values as tuned."""
+    import yaml
+
+    fam = families.get("scalar")
+    base = fam.complete({"plant.a": -0.9, "plant.b": 800.0, "plant.h": 1.0,
+                         "reference.levels": [700.0], "controller.p0": 2.0,
+                         "controller.h": 1.2})
+    structure = {"controller.r": 1, "controller.gain_rule": "binomial",
+                 "controller.disturbance": "sanz"}
+    for scheme, has_p0 in (("proposed", True), ("lechappe", False)):
+        P = {"family": fam, "scheme": scheme, "structure": structure, "train_base": base}
+        ctl = yaml.safe_load(st.tuned_yaml(P, {"controller.kp": 1e-3, "controller.ki": 2e-3},
+                                           "test"))["controller"]
+        assert ctl["kp"] == 1e-3 and ctl["ki"] == 2e-3 and ctl["r"] == 1
+        assert ("p0" in ctl) == has_p0 and ctl.get("p0", 2.0) == 2.0
+        assert "ft" not in ctl and "h" not in ctl and "h_ratio" not in ctl

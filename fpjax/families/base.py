@@ -196,12 +196,13 @@ class Family:
             return ""
         return str(dict(structure or {}).get("controller.disturbance", "sanz"))
 
-    def unused(self, values: Mapping, structure: Mapping, scheme) -> dict:
-        """The knobs of ``values`` set to another value than their default that the loop of
-        ``scheme`` never reads, each with the reason and the fix: the observer pole
-        ``controller.p0`` without the linear disturbance predictor (a scheme without one, or
-        ``controller.disturbance=finite_time``), the finite-time predictor's gains without that
-        predictor."""
+    def unused(self, values: Mapping, structure: Mapping, scheme, *,
+               set_only: bool = True) -> dict:
+        """The knobs of ``values`` set to another value than their default (with ``set_only``
+        false: at any value) that the loop of ``scheme`` never reads, each with the reason and
+        the fix: the observer pole ``controller.p0`` without the linear disturbance predictor
+        (a scheme without one, or ``controller.disturbance=finite_time``), the finite-time
+        predictor's gains without that predictor."""
         from fpjax import schemes
         from fpjax.knobs import is_default
 
@@ -211,7 +212,7 @@ class Family:
         dp = [s for s in self.schemes if schemes.get(s).uses_disturbance_predictor]
         for knob in (P0_KNOB,) + FINITE_TIME_KNOBS:
             if (knob not in values or knob not in self.table
-                    or is_default(self.table[knob], values[knob])):
+                    or set_only and is_default(self.table[knob], values[knob])):
                 continue
             if knob == P0_KNOB:
                 if not obs:

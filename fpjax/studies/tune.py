@@ -730,18 +730,27 @@ def evaluate(spec: TuneSpec, values: Mapping | None = None, *, names: Mapping | 
 def tuned_yaml(P, values: Mapping, note: str) -> str:
     """A ``# @package _global_`` config that pins the controller (and, for a family with one
     plant config, ``Family.plant_config``, the plant) and the tuned values, with the structure
-    they were tuned for."""
+    and the controller's other settings (those its loop reads) they were tuned for."""
     import yaml
 
+    s = P["structure"]
+    # the controller's other settings as they were during tuning (a tuned gain is tuned for
+    # them: the observer pole of tune.yaml, not the scheme's own default), those the loop reads;
+    # not the model delay (controller.h, h_ratio: the scenario's), not the structure (below)
+    fam, base = P["family"], dict(P.get("train_base") or {})
+    unread = fam.unused(base, s, P["scheme"], set_only=False) if base else {}
+    structural = set(getattr(fam.table, "structural", ()))
+    held = {k: v for k, v in base.items()
+            if k.startswith("controller.") and k not in values and k not in unread
+            and k not in structural and k not in ("controller.h", "controller.h_ratio")}
     nested: dict = {}
-    for knob, v in values.items():
+    for knob, v in {**held, **values}.items():
         group, key = knob.split(".", 1)
         d = nested.setdefault(group, {})
         parts = key.split(".")
         for p in parts[:-1]:
             d = d.setdefault(p, {})
-        d[parts[-1]] = float(v)
-    s = P["structure"]
+        d[parts[-1]] = ([float(x) for x in np.ravel(v)] if np.ndim(v) else float(v))
     ctl = nested.setdefault("controller", {})
     # The structure the values were tuned for (observer order, gain rule) travels with them.
     ctl.setdefault("r", int(s["controller.r"]))
