@@ -608,3 +608,21 @@ def test_overrides_on_both_sides_of_multirun_flag():
     got = _argv(["study=mc_table2", "hydra/launcher=fpjax_joblib", "-m", "sweep.part=0/2,1/2"])
     assert got == ["--config-dir", sweeps_dir(), "-m", "--config-name", "mc_table2",
                    "hydra/launcher=fpjax_joblib", "sweep.part=0/2,1/2"]
+
+
+def test_a_study_with_the_users_config_dir_keeps_both_on_the_search_path(tmp_path):
+    """``fpjax-sweep study=mc_table2 --config-dir <tuning run> +tuned=tuned`` (the README's use
+    of a tuned config): the study is still found in sweeps/, the user's directory joins Hydra's
+    search path (it takes one --config-dir); without a study the user's directory is the config
+    directory; a directory that does not exist is refused."""
+    from fpjax.cli.paths import sweeps_dir
+    from fpjax.cli.sweep import _argv
+
+    got = _argv(["study=mc_table2", "--config-dir", str(tmp_path), "+tuned=tuned", "-m",
+                 "sweep.seed=1,2"])
+    assert got == ["--config-dir", sweeps_dir(), "-m", "--config-name", "mc_table2",
+                   "+tuned=tuned", "sweep.seed=1,2", f"hydra.searchpath=[file://{tmp_path}]"]
+    assert _argv([f"--config-dir={tmp_path}", "+tuned=tuned"]) == [
+        "--config-dir", str(tmp_path), "+tuned=tuned"]
+    with pytest.raises(SystemExit):
+        _argv(["study=mc_table2", "--config-dir", str(tmp_path / "nowhere")])

@@ -297,8 +297,9 @@ def _argv(argv: list[str]) -> list[str]:
     argument parser takes one run of overrides only)."""
     multi = [a for a in argv if a in ("-m", "--multirun")]
     argv = multi[:1] + [a for a in argv if a not in ("-m", "--multirun")]
-    out, chosen = [], None
-    for a in argv:
+    out, chosen, user_dir = [], None, None
+    it = iter(argv)
+    for a in it:
         m = re.fullmatch(r"\+?study=(.*)", a)
         if m:
             chosen = m.group(1)
@@ -306,11 +307,26 @@ def _argv(argv: list[str]) -> list[str]:
                 fail(FpjaxInputError(f"study={chosen} is not a ready study; choose one of "
                                      f"{studies()} (files in {sweeps_dir()})"))
             out += ["--config-name", chosen]
+        elif a in ("--config-dir", "-cd") or a.startswith("--config-dir="):
+            user_dir = a.split("=", 1)[1] if "=" in a else next(it, None)
+            if user_dir is None:
+                fail(FpjaxInputError(f"{a} needs a directory: --config-dir DIR"))
         else:
             out.append(a)
-    if not any(a in ("--config-dir", "-cd") or a.startswith("--config-dir=") for a in out):
-        out = ["--config-dir", sweeps_dir()] + out
-    return out
+    if user_dir is None:
+        return ["--config-dir", sweeps_dir()] + out
+    if chosen is None:
+        return ["--config-dir", user_dir] + out
+    # a ready study is a primary config of sweeps/; a directory of the user's (a tuned config:
+    # +tuned=<name>) joins the search path beside it (Hydra takes one --config-dir only)
+    if any(a.startswith(("hydra.searchpath=", "+hydra.searchpath=")) for a in out):
+        fail(FpjaxInputError("with study=<name>, give your config directory as --config-dir DIR "
+                             "or as hydra.searchpath=[file://DIR], not both"))
+    found = Path(user_dir).expanduser().resolve()
+    if not found.is_dir():
+        fail(FpjaxInputError(f"--config-dir {user_dir}: no such directory (give the directory "
+                             "that holds your config group, e.g. a tuning run's directory)"))
+    return ["--config-dir", sweeps_dir()] + out + [f"hydra.searchpath=[file://{found}]"]
 
 
 def check_new_axes(argv: list[str]) -> None:
