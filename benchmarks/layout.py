@@ -32,7 +32,6 @@ import hashlib
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -133,6 +132,9 @@ def child(mode: str, S: int, blocks: int, core: int) -> dict:
 
 
 def main(argv=None) -> None:
+    sys.path.insert(0, str(HERE))
+    from xla_levers import child_result
+
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenarios", default="256,1024")
     ap.add_argument("--blocks", type=int, default=32)
@@ -149,14 +151,9 @@ def main(argv=None) -> None:
         for S in (int(s) for s in a.scenarios.split(",")):
             for mode in MODES:
                 env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-                p = subprocess.run([sys.executable, __file__, "--child", mode, "--scenarios",
-                                    str(S), "--blocks", str(a.blocks), "--core", str(a.core)],
-                                   env=env, capture_output=True, text=True)
-                line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-                if not line:
-                    print(p.stderr[-3000:], file=sys.stderr)
-                    raise SystemExit(f"layout: {mode} at {S} failed")
-                r = json.loads(line[0][7:])
+                r = child_result([sys.executable, __file__, "--child", mode, "--scenarios",
+                                  str(S), "--blocks", str(a.blocks), "--core", str(a.core)],
+                                 env, f"layout: {mode} at {S}")
                 runs.setdefault(f"{S} | {mode}", []).append(r)
                 print(f"[layout] round {rnd + 1} S={S:>5} {mode:<20} "
                       f"{r['ns_per_scenario_step']:6.1f} ns per scenario-step, compile "

@@ -106,6 +106,17 @@ def step_profile(txt: str, trip: int) -> dict:
                 element_by_opcode=elem)
 
 
+def child_result(cmd, env, what: str) -> dict:
+    """Run a benchmark's child process and return the JSON of its ``RESULT`` line (its stderr's
+    end and an exit naming ``what`` if it printed none)."""
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+    if not line:
+        print(p.stderr[-3000:], file=sys.stderr)
+        raise SystemExit(f"{what} failed")
+    return json.loads(line[0][7:])
+
+
 def child(args) -> None:
     os.sched_setaffinity(0, {args.core})
     sys.path.insert(0, str(HERE))
@@ -190,12 +201,7 @@ def main(argv=None) -> None:
                 cmd = [sys.executable, __file__, "--child", "--scheme", scheme,
                        "--scenarios", str(a.scenarios), "--steps", str(a.steps),
                        "--core", str(a.core), "--whatif", whatif]
-                p = subprocess.run(cmd, env=env, capture_output=True, text=True)
-                line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-                if not line:
-                    print(p.stderr[-3000:], file=sys.stderr)
-                    raise SystemExit(f"{name}/{scheme} failed")
-                r = json.loads(line[0][7:])
+                r = child_result(cmd, env, f"{name}/{scheme}")
                 runs.setdefault(f"{scheme} | {name}", []).append(r)
                 print(f"[xla_levers] round {rnd + 1} {scheme:>8} | {name:<22} fpjax "
                       f"{r['fpjax']['rate']:.3g}/s (steps {r['fpjax']['steps_rate']:.3g}), "
