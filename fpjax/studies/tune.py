@@ -739,10 +739,9 @@ def tuned_yaml(P, values: Mapping, note: str) -> str:
     # not the model delay (controller.h, h_ratio: the scenario's), not the structure (below)
     fam, base = P["family"], dict(P.get("train_base") or {})
     unread = fam.unused(base, s, P["scheme"], set_only=False) if base else {}
-    structural = set(getattr(fam.table, "structural", ()))
     held = {k: v for k, v in base.items()
-            if k.startswith("controller.") and k not in values and k not in unread
-            and k not in structural and k not in ("controller.h", "controller.h_ratio")}
+            if k.startswith("controller.") and k not in unread
+            and k not in fam.table.structural and k not in ("controller.h", "controller.h_ratio")}
     nested: dict = {}
     for knob, v in {**held, **values}.items():
         group, key = knob.split(".", 1)
