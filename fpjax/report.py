@@ -169,11 +169,31 @@ def _labels(jobs: Sequence[Job]) -> None:
             v = _get(j.cfg, k)
             parts.append(str(v) if k.endswith(".name") else f"{k.split('.')[-1]}={v}")
         j.label = " · ".join(parts) or j.label
-    seen = {}
-    for j in jobs:  # identical labels (e.g. only an unlisted setting differs): number them
-        seen[j.label] = seen.get(j.label, 0) + 1
-        if seen[j.label] > 1:
-            j.label = f"{j.label} ({j.path.name})"
+    groups: dict = {}
+    for j in jobs:
+        groups.setdefault(j.label, []).append(j)
+    for same in (g for g in groups.values() if len(g) > 1):
+        # jobs the listed settings do not tell apart: every one of them labelled by the other
+        # settings that differ among them (or, if none does, by its directory)
+        flats = [_flat_settings(j.cfg) for j in same]
+        names = sorted({k for f in flats for k in f})
+        diff = [k for k in names if not k.startswith(("report.", "sweep."))
+                and len({json.dumps(f.get(k), default=str) for f in flats}) > 1]
+        for j, f in zip(same, flats):
+            extra = [f"{k.removesuffix('.name')}={f.get(k)}" for k in diff[:3]]
+            j.label = " · ".join([j.label] + extra) if extra else f"{j.label} ({j.path.name})"
+
+
+def _flat_settings(cfg: dict, prefix: str = "") -> dict:
+    """A nested settings dict as ``{dotted key: value}``."""
+    out = {}
+    for k, v in cfg.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat_settings(v, key + "."))
+        else:
+            out[key] = v
+    return out
 
 
 # ------------------------------------------------------------------------------------------
@@ -778,11 +798,12 @@ def _axes_text(job: Job) -> str:
 
 def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
                  metric: str | None = None, overlay: str | None = None, marks=None,
-                 title: str | None = None) -> Path:
+                 title: str | None = None, others: Sequence[Path] = ()) -> Path:
     """Write ``report.md`` (or ``report.html``) and figures into ``out`` for the sweep
     directories ``dirs`` (several: side by side). Report options default to the first job's
     ``report`` config section, then to :data:`fpjax.studies.sweep.plan.REPORT_DEFAULTS`
-    (``fmt`` None: that default's format, md)."""
+    (``fmt`` None: that default's format, md). ``others``: finished sweep directories beside
+    them that the report leaves out (listed at its end, with how to report them all)."""
     from fpjax.studies.sweep.plan import REPORT_DEFAULTS
     from fpjax.studies.sweep.tables import resolve_metric
 
@@ -811,12 +832,12 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
     j0 = jobs[0]
     name = title or str(_get(j0.cfg, "sweep.name", "sweep"))
     md = [f"# fpjax sweep report: {name}", ""]
-    md += [f"{len(jobs)} job(s); axes: {_axes_text(j0)}; "
-           f"{j0.manifest['n_scenarios']} scenarios per job"
-           + (f" ({j0.manifest['samples']} Monte-Carlo draws per grid point, seed "
-              f"{j0.manifest['seed']})" if j0.manifest["samples"] else "")
-           + f"; T = {j0.manifest['T']:g} s, dt = {j0.manifest['dt']:g} s; plant "
-           f"`{_get(j0.cfg, 'plant.name')}`, reference `{_get(j0.cfg, 'reference.name')}`.", ""]
+    heads = [_header_parts(j) for j in jobs]
+    # what every job shares goes in the header; what differs, per job in the Jobs list below
+    shared = [k for k in heads[0] if all(h.get(k) == heads[0][k] for h in heads)]
+    differ = [k for k in heads[0] if k not in shared]
+    md += ["; ".join([f"{len(jobs)} job(s)"] + [heads[0][k] for k in shared])
+           + (f"; per job (see *Jobs*): {', '.join(differ)}" if differ else "") + ".", ""]
     notes_cfg = _get(j0.cfg, "sweep.notes")
     if notes_cfg:
         md += [str(notes_cfg).strip(), ""]
@@ -867,7 +888,13 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
     if worst_figure(jobs, metric, k_worst, out / "worst.png"):
         md += ["![worst](worst.png)", ""]
     md += ["## Jobs", ""] + [f"- {j.label}: `{j.path}` (fingerprint "
-                             f"{j.manifest['fingerprint']})" for j in jobs] + [""]
+                             f"{j.manifest['fingerprint']}"
+                             + "".join(f"; {h[k]}" for k in differ) + ")"
+                             for j, h in zip(jobs, heads)] + [""]
+    if others:
+        md += [f"Not in this report: {len(others)} other finished job(s) in this directory "
+               f"(earlier runs): " + ", ".join(f"`{Path(o).name}`" for o in others)
+               + f". `fpjax-report {out}` puts all {len(others) + len(jobs)} side by side.", ""]
     text = "\n".join(md)
     if not (out / "manifest.json").exists():  # a multirun's top: one summary of all jobs
         (out / "summary.json").write_text(json.dumps(
@@ -880,6 +907,21 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
         path = out / "report.md"
         path.write_text(text)
     return path
+
+
+def _header_parts(j: Job) -> dict:
+    """The report header's facts about one job, by name (the header prints those every job
+    shares; the Jobs list those that differ)."""
+    m = j.manifest
+    return {
+        "axes": f"axes: {_axes_text(j)}",
+        "scenarios": f"{m['n_scenarios']} scenarios per job"
+        + (f" ({m['samples']} Monte-Carlo draws per grid point, seed {m['seed']})"
+           if m["samples"] else ""),
+        "horizon": f"T = {m['T']:g} s, dt = {m['dt']:g} s",
+        "plant": f"plant `{_get(j.cfg, 'plant.name')}`",
+        "reference": f"reference `{_get(j.cfg, 'reference.name')}`",
+    }
 
 
 def _tolerance_table(jobs: Sequence[Job]) -> list[str]:

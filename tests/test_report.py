@@ -89,6 +89,21 @@ def test_multirun_report_side_by_side(tmp_path, capsys, sweep_cli):
     assert html.name == "report.html" and "<table>" in html.read_text()
     rc, _ = _report_cli(capsys, str(tmp_path))
     assert rc == 0  # tmp_path holds the multirun below it: found recursively
+    # a second multirun into the same directory: its report has its own job and names the
+    # others; a job the listed settings do not tell apart is labelled by what differs, and a
+    # header fact that differs between jobs moves to each job's line
+    sweep_cli(tmp_path, "controller=fsa", "T=3", "dt=0.01", "plant.db_rel=0.1",
+              "sweep.axes={controller: {h_ratio: [values, 0.5, 1.0]}, "
+              "plant: {h: {values: [0.5, 1.0]}}}", "report.trajectories=0",
+              f"hydra.sweep.dir={tmp_path / 'mr'}", multirun=True)
+    own = (tmp_path / "mr" / "report.md").read_text()
+    assert "1 job(s)" in own and "Not in this report: 2 other finished job(s)" in own
+    rc, err = _report_cli(capsys, str(tmp_path / "mr"))
+    assert rc == 0, err[-3000:]
+    text = (tmp_path / "mr" / "report.md").read_text()
+    assert "3 job(s)" in text and "per job (see *Jobs*): axes, scenarios" in text
+    assert "fsa · plant.db_rel=0.1" in text and "fsa · plant.db_rel=0.2" in text
+    assert "\n- lechappe: " in text and "4 scenarios per job" in text
     empty = tmp_path / "empty"
     empty.mkdir()
     rc, err = _report_cli(capsys, str(empty))

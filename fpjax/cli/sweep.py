@@ -261,8 +261,13 @@ class MultirunReport(Callback):
                              for ov in _job_overrides(list(config.hydra.overrides.task)))
         jobs = [d for d in mine if status(d)[0] == "complete"] or report.find_jobs(root)
         if len(jobs) > 0:
-            path = report.build_report(jobs, root, fmt=str(rep["format"]))
+            others = [d for d in report.find_jobs(root) if d not in set(jobs)]
+            path = report.build_report(jobs, root, fmt=str(rep["format"]), others=others)
             _log(f"fpjax-sweep: {len(jobs)} job(s) side by side: {path}")
+            if others:
+                _log(f"fpjax-sweep: {root} also holds {len(others)} finished job(s) of earlier "
+                     f"runs, not in that report: fpjax-report {root} puts all "
+                     f"{len(others) + len(jobs)} side by side")
 
 
 def _job_overrides(task: list[str]) -> list[list[str]]:
