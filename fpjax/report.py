@@ -167,7 +167,7 @@ def _labels(jobs: Sequence[Job]) -> None:
         parts = []
         for k in keys:
             v = _get(j.cfg, k)
-            parts.append(str(v) if k.endswith(".name") else f"{k.split('.')[-1]}={v}")
+            parts.append(str(v) if k.endswith(".name") else f"{k.split('.')[-1]}={_num(v)}")
         j.label = " · ".join(parts) or j.label
     groups: dict = {}
     for j in jobs:
@@ -180,7 +180,7 @@ def _labels(jobs: Sequence[Job]) -> None:
         diff = [k for k in names if not k.startswith(("report.", "sweep."))
                 and len({json.dumps(f.get(k), default=str) for f in flats}) > 1]
         for j, f in zip(same, flats):
-            extra = [f"{k.removesuffix('.name')}={f.get(k)}" for k in diff[:3]]
+            extra = [f"{k.removesuffix('.name')}={_num(f.get(k))}" for k in diff[:3]]
             j.label = " · ".join([j.label] + extra) if extra else f"{j.label} ({j.path.name})"
 
 
@@ -469,7 +469,9 @@ def heatmaps(jobs: Sequence[Job], metric: str, path: Path, *, overlay=None, mark
             ax.plot([], [], color=COLORS[i % 10], lw=1.8,
                     label=f"{job.label}: {100 * (1 - fail.mean()):.0f} % not diverged")
         _map_axes(ax, ga, xs_log, ys_log)
-        ax.set_title("divergence boundaries of all jobs (no growth rates measured)\n"
+        why = ("no growth rates measured" if not any(has_growth(j) for j in jobs)
+               else "σ = 0 boundaries: the growth-rate figure")
+        ax.set_title(f"divergence boundaries of all jobs ({why})\n"
                      "(< 50 % of draws crossed the bound before T)", fontsize=9)
         ax.legend(fontsize=7, loc="best")
         ax.grid(alpha=0.3)
@@ -789,25 +791,40 @@ def _unstable_table(job: Job, k: int) -> list[str]:
     return lines
 
 
+def _num(v) -> str:
+    """A setting's value as a person writes it (60, 0.001, 21; not 60.0, 21.0)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        return str(v)
+    return f"{float(v):g}"
+
+
 def _axes_text(job: Job) -> str:
     parts = []
     for a in job.manifest["axes"]:
-        parts.append(f"`{a['name']}` {a['kind']} {a['args']}")
+        args = a["args"]
+        shown = ("[" + ", ".join(_num(x) for x in args) + "]"
+                 if isinstance(args, (list, tuple)) else str(args))
+        parts.append(f"`{a['name']}` {a['kind']} {shown}")
     return "; ".join(parts) or "none"
 
 
 def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
                  metric: str | None = None, overlay: str | None = None, marks=None,
-                 title: str | None = None, others: Sequence[Path] = ()) -> Path:
+                 title: str | None = None) -> Path:
     """Write ``report.md`` (or ``report.html``) and figures into ``out`` for the sweep
     directories ``dirs`` (several: side by side). Report options default to the first job's
     ``report`` config section, then to :data:`fpjax.studies.sweep.plan.REPORT_DEFAULTS`
-    (``fmt`` None: that default's format, md). ``others``: finished sweep directories beside
-    them that the report leaves out (listed at its end, with how to report them all)."""
+    (``fmt`` None: that default's format, md). Directories that hold the same study (one
+    fingerprint) are reported once, the later ones named in the Jobs list."""
     from fpjax.studies.sweep.plan import REPORT_DEFAULTS
     from fpjax.studies.sweep.tables import resolve_metric
 
-    jobs = [Job(d) for d in dirs]
+    jobs, same = [], []
+    for d in dirs:  # one study in two directories (named by different overrides): once
+        j = Job(d)
+        first = next((k for k in jobs if k.manifest["fingerprint"] == j.manifest["fingerprint"]),
+                     None)
+        (jobs.append(j) if first is None else same.append((j, first)))
     if not jobs:
         raise FileNotFoundError("no finished sweep (manifest.json + results.npz) found")
     _labels(jobs)
@@ -857,9 +874,12 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
                + ("The last panel overlays every job's stability boundary." if len(jobs) > 1
                   else ""), ""]
         md += [f"- {n}" for n in notes] + ([""] if notes else [])
-        if all(has_growth(j) for j in jobs):
+        gjobs = [j for j in jobs if has_growth(j)]
+        if gjobs:  # the jobs that measured σ (the others named)
             p = out / "growth.png"
-            gnotes = growth_maps(jobs, p, overlay=overlay)
+            gnotes = growth_maps(gjobs, p, overlay=overlay)
+            gnotes += [f"{j.label}: no growth rate measured (its horizon or its settings): "
+                       "not in this figure" for j in jobs if not has_growth(j)]
             figs.append(("Growth rate", p, "σ per cell, σ = 0 contour"))
             md += ["## Stability: growth rate σ", "", f"![growth rate]({p.name})", "",
                    "σ [1/s] is the growth rate of each scenario's free response seen in the "
@@ -891,10 +911,9 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
                              f"{j.manifest['fingerprint']}"
                              + "".join(f"; {h[k]}" for k in differ) + ")"
                              for j, h in zip(jobs, heads)] + [""]
-    if others:
-        md += [f"Not in this report: {len(others)} other finished job(s) in this directory "
-               f"(earlier runs): " + ", ".join(f"`{Path(o).name}`" for o in others)
-               + f". `fpjax-report {out}` puts all {len(others) + len(jobs)} side by side.", ""]
+    md += [f"- `{j.path}`: the same study as {first.label} (fingerprint "
+           f"{j.manifest['fingerprint']}), reported once" for j, first in same]
+    md += [""] if same else []
     text = "\n".join(md)
     if not (out / "manifest.json").exists():  # a multirun's top: one summary of all jobs
         (out / "summary.json").write_text(json.dumps(

@@ -3,9 +3,11 @@ inner-loop peak gains; the closed-form delay margin of a P loop, confirmed by si
 fpjax-sweep, run in this process), and the reports of a 2-D multirun (controllers side by side)
 and a Monte-Carlo sweep (CDFs, e(t) bands, worst cases)."""
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
+
 import pytest
 
 from fpjax import report
@@ -89,20 +91,34 @@ def test_multirun_report_side_by_side(tmp_path, capsys, sweep_cli):
     assert html.name == "report.html" and "<table>" in html.read_text()
     rc, _ = _report_cli(capsys, str(tmp_path))
     assert rc == 0  # tmp_path holds the multirun below it: found recursively
-    # a second multirun into the same directory: its report has its own job and names the
-    # others; a job the listed settings do not tell apart is labelled by what differs, and a
-    # header fact that differs between jobs moves to each job's line
+    # a second multirun into the same directory: the directory's report then has every job;
+    # a job the listed settings do not tell apart is labelled by what differs, and a header
+    # fact that differs between jobs moves to each job's line
+    capsys.readouterr()
     sweep_cli(tmp_path, "controller=fsa", "T=3", "dt=0.01", "plant.db_rel=0.1",
               "sweep.axes={controller: {h_ratio: [values, 0.5, 1.0]}, "
               "plant: {h: {values: [0.5, 1.0]}}}", "report.trajectories=0",
               f"hydra.sweep.dir={tmp_path / 'mr'}", multirun=True)
-    own = (tmp_path / "mr" / "report.md").read_text()
-    assert "1 job(s)" in own and "Not in this report: 2 other finished job(s)" in own
-    rc, err = _report_cli(capsys, str(tmp_path / "mr"))
-    assert rc == 0, err[-3000:]
+    assert "3 job(s) side by side (2 of them from earlier runs" in capsys.readouterr().err
     text = (tmp_path / "mr" / "report.md").read_text()
     assert "3 job(s)" in text and "per job (see *Jobs*): axes, scenarios" in text
     assert "fsa · plant.db_rel=0.1" in text and "fsa · plant.db_rel=0.2" in text
+    # the first study again with a default written out: another directory name, the same
+    # study (fingerprint): not computed again, and reported once
+    sweep_cli(tmp_path, "controller=lechappe,fsa", "T=3", "dt=0.01", "plant.db_rel=0.2",
+              "sweep.axes={controller: {h_ratio: [values, 0.5, 1.0, 1.5]}, "
+              "plant: {h: {values: [0.5, 1.0]}}}", "report.trajectories=0",
+              f"hydra.sweep.dir={tmp_path / 'mr'}", multirun=True)
+    err = capsys.readouterr().err
+    assert err.count("is already finished in") == 2 and "compiled in" not in err
+    assert "3 job(s) side by side" in err
+    assert len(report.find_jobs(tmp_path / "mr")) == 3
+    # a finished study copied to another directory: found, reported once
+    shutil.copytree(jobs[1], tmp_path / "mr" / "copy")
+    rc, err = _report_cli(capsys, str(tmp_path / "mr"))
+    assert rc == 0, err[-3000:]
+    again = (tmp_path / "mr" / "report.md").read_text()
+    assert "3 job(s)" in again and "copy`: the same study as fsa · plant.db_rel=0.2" in again
     assert "\n- lechappe: " in text and "4 scenarios per job" in text
     empty = tmp_path / "empty"
     empty.mkdir()

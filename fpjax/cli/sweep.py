@@ -26,6 +26,7 @@ the part that finds every chunk present and verified assembles the study. Files:
 """
 from __future__ import annotations
 
+import json
 import os
 import re
 import sys
@@ -189,20 +190,49 @@ def parse_part(value) -> tuple[int, int]:
     return parse(value, "sweep.part")
 
 
-def execute(cfg: DictConfig, out: Path, log=_log) -> dict:
+def execute(cfg: DictConfig, out: Path, log=_log, named: bool = False) -> dict:
     """Run (or resume) the sweep of ``cfg`` into ``out`` (:func:`fpjax.studies.run_sweep`);
     returns its summary. With ``sweep.part=i/n`` this process computes part i's chunks (then,
     with ``sweep.steal``, any left); the process that finds every chunk present and verified
     assembles the study (a part that leaves chunks to others returns
     ``{"failure_rate": nan, "part": ...}``). Writes the resolved ``config.yaml`` for humans
-    (nothing reads it)."""
+    (nothing reads it). ``named``: ``out`` was named by the overrides (:func:`dirname`), so a
+    finished sibling holding the same study (another name, one fingerprint) is used instead of
+    computing it again."""
     from fpjax.studies.sweep.run import run_sweep
 
     part = parse_part(cfg.sweep.get("part", None))
     p = plan(cfg)
+    twin = _finished_sibling(Path(out), p["fingerprint"]) if named else None
+    if twin is not None:  # e.g. a default value written out: the same study, already done
+        log(f"fpjax-sweep: {out}: the same study (fingerprint {p['fingerprint']}) is already "
+            f"finished in {twin}: nothing to compute; its results are there")
+        return json.loads((twin / "summary.json").read_text())
     return run_sweep(p["spec"], Path(out), part=part, steal=cfg.sweep.get("steal", True),
                      progress=cfg.sweep.get("progress", True), log=log, names=CONFIG_NAMES,
                      plan=p, files={"config.yaml": _config_text(p["resolved"])})
+
+
+def _finished_sibling(out: Path, fingerprint: str) -> Path | None:
+    """A finished sweep directory beside ``out`` (not ``out`` itself) holding the study of
+    ``fingerprint``: the overrides that name the directories differed (a default written out,
+    ``controller=lechappe`` beside no override) but not the study. None if ``out`` has results
+    of its own or started, or no sibling matches."""
+    from fpjax.store import status
+
+    if (out / "manifest.json").exists() or not out.parent.is_dir():
+        return None
+    for d in sorted(out.parent.iterdir()):
+        m = d / "manifest.json"
+        if d == out or not m.is_file():
+            continue
+        try:
+            same = json.loads(m.read_text()).get("fingerprint") == fingerprint
+        except (OSError, ValueError):
+            continue
+        if same and status(d)[0] == "complete":
+            return d
+    return None
 
 
 def _outdir(cfg) -> Path:
@@ -233,7 +263,7 @@ def _hydra_main(cfg: DictConfig) -> float:
     start_job(cfg)
     out = _outdir(cfg)
     try:
-        summary = execute(cfg, out)
+        summary = execute(cfg, out, named=out.name == dirname(_overrides()))
     except FpjaxInputError as err:
         _remove_if_empty(out)
         fail(err)
@@ -253,21 +283,17 @@ class MultirunReport(Callback):
         from fpjax import report
 
         root = Path(str(config.hydra.sweep.dir))
-        from fpjax.store import status
-
-        # only this multirun's jobs (the directory may hold jobs of earlier multiruns); the
-        # parts of a split sweep (sweep.part=i/n) are one job
-        mine = dict.fromkeys(root / dirname(ov)
-                             for ov in _job_overrides(list(config.hydra.overrides.task)))
-        jobs = [d for d in mine if status(d)[0] == "complete"] or report.find_jobs(root)
+        # every finished job in the directory, this multirun's and earlier ones' (what
+        # fpjax-report <dir> writes; the parts of a split sweep are one job)
+        mine = set(root / dirname(ov)
+                   for ov in _job_overrides(list(config.hydra.overrides.task)))
+        jobs = report.find_jobs(root)
         if len(jobs) > 0:
-            others = [d for d in report.find_jobs(root) if d not in set(jobs)]
-            path = report.build_report(jobs, root, fmt=str(rep["format"]), others=others)
-            _log(f"fpjax-sweep: {len(jobs)} job(s) side by side: {path}")
-            if others:
-                _log(f"fpjax-sweep: {root} also holds {len(others)} finished job(s) of earlier "
-                     f"runs, not in that report: fpjax-report {root} puts all "
-                     f"{len(others) + len(jobs)} side by side")
+            path = report.build_report(jobs, root, fmt=str(rep["format"]))
+            earlier = len([d for d in jobs if d not in mine])
+            _log(f"fpjax-sweep: {len(jobs)} job(s) side by side"
+                 + (f" ({earlier} of them from earlier runs into {root})" if earlier else "")
+                 + f": {path}")
 
 
 def _job_overrides(task: list[str]) -> list[list[str]]:
