@@ -512,8 +512,9 @@ class Store:
         are waited for at the end (and computed here if their claimant died without writing
         them). ``fn(cols) -> {name: (chunk, ...) array}`` sees fixed shapes (the last chunk is
         padded by repeating its last scenario; the padding is cut). ``prepare(example) -> fn``
-        is called once, only if some chunk is left to compute here. Returns the number of
-        verified chunks of the sweep seen by this call."""
+        is called once, when this call has claimed the first chunk it computes (a part whose
+        chunks other parts compute compiles nothing). Returns the number of verified chunks of
+        the sweep seen by this call."""
         S = len(next(iter(columns.values())))
         chunk = max(1, min(int(chunk), S))
         total = -(-S // chunk)
@@ -537,15 +538,22 @@ class Store:
             self.log(f"fpjax-sweep: part {me}/{n_parts}: {len(own)} of its "
                      f"{len(range(me, total, n_parts))} chunks to compute"
                      + (", then any chunk left by the other parts" if steal else ""))
+            if me >= total:
+                self.log(f"fpjax-sweep: part {me}/{n_parts} has no chunk of its own: the sweep "
+                         f"has {total} chunk(s) of {chunk} scenarios, fewer than its {n_parts} "
+                         "parts (a smaller sweep.chunk splits it finer)")
         rows = lambda c: take_rows({k: np.asarray(v) for k, v in columns.items()},  # noqa: E731
                                    *rng(c), chunk)
-        if mine and prepare is not None:
-            fn = prepare(take_rows({k: np.asarray(v) for k, v in columns.items()}, 0,
-                                   min(chunk, S), chunk))
         bar = Progress(S, total, len(done), sum(rng(c)[1] - rng(c)[0] for c in done),
                        enabled=progress and bool(mine))
+        compiled = [prepare is None]
 
         def compute(c):
+            nonlocal fn
+            if not compiled[0]:  # (the first chunk this call computes)
+                fn = prepare(take_rows({k: np.asarray(v) for k, v in columns.items()}, 0,
+                                       min(chunk, S), chunk))
+                compiled[0] = True
             lo, hi = rng(c)
             res = fn(rows(c))
             res = {k: np.asarray(v)[: hi - lo] for k, v in res.items()}
@@ -577,6 +585,8 @@ class Store:
                     done.add(c)
         finally:
             bar.close()
+        if stats is not None:
+            stats["missing_chunks"] = sorted(set(range(total)) - done)
         return len(done)
 
     def load(self, S: int, chunk: int, fingerprint: str | None = None) -> dict | None:

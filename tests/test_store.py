@@ -412,10 +412,16 @@ def test_parts_in_turn_then_the_last_assembles(finished, tmp_path, capsys):
     s0, log0 = _run(d, "sweep.part=0/2", "sweep.steal=false")
     assert np.isnan(s0["failure_rate"]) and s0["chunks_done"] == 2 and s0["n_chunks"] == 3
     assert "the part that finishes last assembles the study" in log0
+    assert f"chunks of the sweep in {d})" in log0 and "belong to part(s) 1/2" in log0
     rc, err = _report(d, capsys)  # a sweep with a part still to run: not finished
     assert rc == 2 and "not finished (2/3 chunks done)" in err
     s1, log1 = _run(d, "sweep.part=1/2", "sweep.steal=false")
     assert s1["n"] == 6 and s1["scenarios_this_run"] == 2
+    assert "assembled from the chunks of all 2 parts" in log1
+    # more parts than chunks: a part without a chunk of its own says so and compiles nothing
+    _, log3 = _run(tmp_path / "e", "sweep.part=3/4", "sweep.steal=false")
+    assert "part 3/4 has no chunk of its own: the sweep has 3 chunk(s)" in log3
+    assert "compiled in" not in log3
     _same_rows(d, finished)
     assert json.loads((d / "manifest.json").read_text())["fingerprint"] == \
         json.loads((finished / "manifest.json").read_text())["fingerprint"]

@@ -131,8 +131,11 @@ def _run_and_assemble(p, out: Path, store, part, steal, progress, log) -> dict:
             return json.loads((out / "summary.json").read_text())
         raw = store.load(dsg.n, chunk, p["fingerprint"])
         if raw is None:
+            left = sorted({c % part[1] for c in timing.get("missing_chunks", ())})
             log(f"fpjax-sweep: part {part[0]}/{part[1]} done ({here}; {n_done}/{total} chunks "
-                "of the sweep present): the part that finishes last assembles the study")
+                f"of the sweep in {out}): the part that finishes last assembles the study"
+                + (f"; chunks still missing belong to part(s) "
+                   f"{', '.join(f'{i}/{part[1]}' for i in left)}" if left else ""))
             return {"failure_rate": float("nan"), "part": f"{part[0]}/{part[1]}",
                     "chunks_done": n_done, "n_chunks": total}
         summary = _assemble(p, out, raw, timing, wall, run_s, log,
@@ -144,8 +147,9 @@ def _run_and_assemble(p, out: Path, store, part, steal, progress, log) -> dict:
             path = report.build_report([out], out, fmt=str(p["report"]["format"]))
             log(f"fpjax-sweep: report {path}")
     fr = summary["failure_rate"]
+    split = f"; assembled from the chunks of all {part[1]} parts" if part[1] > 1 else ""
     log(f"fpjax-sweep: {p['scheme']}: {dsg.n} scenarios, failure rate {fr:.3g}, "
-        f"{wall:.1f} s this run ({here}); results in {out}")
+        f"{wall:.1f} s this run ({here}{split}); results in {out}")
     return summary
 
 
