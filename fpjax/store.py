@@ -450,7 +450,8 @@ class Store:
             else:
                 if int(old["chunk"]) != int(manifest["chunk"]) and not old.get("complete"):
                     self.log(f"fpjax-sweep: resuming with the first run's chunk size "
-                             f"{old['chunk']} (sweep.chunk={manifest['chunk']} ignored)")
+                             f"{old['chunk']} (this run's would be {manifest['chunk']}: the "
+                             "chunks of one sweep keep one size)")
                 manifest = old
             if self._writers is None:
                 self._writers = _open_lock(self.out / ".writers.lock")
