@@ -138,3 +138,23 @@ def test_cli_entry_point_runs_and_reports_errors(tmp_path):
     assert proc.returncode == 2
     assert "plant.h = 5 s is beyond the delay buffer" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_an_added_group_that_is_not_on_the_search_path_is_refused():
+    """``+tuned=tuned`` with a ``--config-dir`` that holds no ``tuned`` group: Hydra adds a
+    plain key ``tuned: tuned`` that nothing reads (the untuned controller would run); refused,
+    naming the tuning run's directory. A group that was found, or a dotted key, passes."""
+    from omegaconf import OmegaConf
+
+    from fpjax.cli.common import check_added_groups
+    from fpjax.validate import FpjaxInputError
+
+    with pytest.raises(FpjaxInputError, match=r"\+tuned=tuned: no config group 'tuned'.*"
+                                              r"outputs/tune/<date>/<time>"):
+        check_added_groups(OmegaConf.create({"T": 2.0, "tuned": "tuned"}), ["+tuned=tuned"])
+    with pytest.raises(FpjaxInputError, match=r"\+foo=1: no config group 'foo'"):
+        check_added_groups(OmegaConf.create({"foo": 1}), ["+foo=1"])
+    check_added_groups(OmegaConf.create({"tuned": {"controller": {"kp": 1e-3}}}),
+                       ["+tuned=tuned"])
+    check_added_groups(OmegaConf.create({"sweep": {"axes": {"x": [1]}}}),
+                       ["+sweep.axes.x=[values,1]", "T=2"])

@@ -628,6 +628,11 @@ def test_a_study_with_the_users_config_dir_keeps_both_on_the_search_path(tmp_pat
                  "sweep.seed=1,2"])
     assert got == ["--config-dir", sweeps_dir(), "-m", "--config-name", "mc_table2",
                    "+tuned=tuned", "sweep.seed=1,2", f"hydra.searchpath=[file://{tmp_path}]"]
+    # an option after the overrides (--cfg job) stays after the search path's override
+    assert _argv(["study=mc_table2", "--config-dir", str(tmp_path), "+tuned=tuned", "--cfg",
+                  "job"]) == ["--config-dir", sweeps_dir(), "--config-name", "mc_table2",
+                              "+tuned=tuned", f"hydra.searchpath=[file://{tmp_path}]", "--cfg",
+                              "job"]
     assert _argv([f"--config-dir={tmp_path}", "+tuned=tuned"]) == [
         "--config-dir", str(tmp_path), "+tuned=tuned"]
     with pytest.raises(SystemExit):

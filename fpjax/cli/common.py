@@ -353,10 +353,42 @@ def quiet_logs() -> None:
 
 
 def start_job(cfg: DictConfig) -> None:
-    """What every Hydra entry point does first: the compilation cache from ``cfg.cache_dir``
-    (the key taken out of ``cfg``) and the libraries' INFO logs lowered."""
+    """What every Hydra entry point does first: refuse a ``+name=value`` that found no config
+    group (:func:`check_added_groups`), the compilation cache from ``cfg.cache_dir`` (the key
+    taken out of ``cfg``) and the libraries' INFO logs lowered."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        overrides = [str(o) for o in HydraConfig.get().overrides.task]
+    except ValueError:  # composed without a Hydra run
+        overrides = []
+    try:
+        check_added_groups(cfg, overrides)
+    except FpjaxInputError as err:
+        fail(err)
     use_cache_setting(cfg)
     quiet_logs()
+
+
+def check_added_groups(cfg: DictConfig, overrides) -> None:
+    """``+name=value`` (no dot) adds config group ``name``'s option ``value``; where the search
+    path holds no such group, Hydra adds a plain key ``name: value`` instead and nothing reads
+    it (``+tuned=tuned`` with a ``--config-dir`` that is not a tuning run's directory would run
+    the untuned controller). Refused, naming the fix."""
+    for o in overrides:
+        key, eq, val = str(o).partition("=")
+        if not eq or not key.startswith("+") or "." in key or "/" in key:
+            continue
+        name = key.lstrip("+")
+        node = cfg.get(name, None)
+        if isinstance(node, (DictConfig, ListConfig)) or node is None:
+            continue
+        hint = (" A tuned config lives in its tuning run's directory: give that directory "
+                "(outputs/tune/<date>/<time>, the one holding tuned/tuned.yaml) as "
+                "--config-dir." if name == "tuned" else "")
+        raise FpjaxInputError(
+            f"{key}={val}: no config group {name!r} with an option {val!r} is on the config "
+            f"search path, so it would be ignored.{hint}")
 
 
 def fail(err: Exception) -> None:

@@ -357,7 +357,17 @@ def _argv(argv: list[str]) -> list[str]:
     if not found.is_dir():
         fail(FpjaxInputError(f"--config-dir {user_dir}: no such directory (give the directory "
                              "that holds your config group, e.g. a tuning run's directory)"))
-    return ["--config-dir", sweeps_dir()] + out + [f"hydra.searchpath=[file://{found}]"]
+    # (next to the user's overrides: argparse takes one run of them, so an option given after
+    # them, ``--cfg job``, must stay after this one too)
+    at = max((i + 1 for i, a in enumerate(out) if "=" in a and not a.startswith("-")
+              and (i == 0 or out[i - 1] not in _VALUED)), default=len(out))
+    return (["--config-dir", sweeps_dir()] + out[:at] + [f"hydra.searchpath=[file://{found}]"]
+            + out[at:])
+
+
+# Hydra's command-line options that take a value (the next argument)
+_VALUED = ("--config-name", "-cn", "--config-path", "-cp", "--config-dir", "-cd", "--cfg", "-c",
+           "--package", "-p", "--experimental-rerun")
 
 
 def check_new_axes(argv: list[str]) -> None:
