@@ -652,13 +652,19 @@ def summarise(ev: Mapping, alpha: float) -> dict:
         v = ev[name]
         s[f"{name}_mean"] = float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
     if "growth_rate" in ev and np.any(np.isfinite(ev["growth_rate"])):
-        from fpjax.stability import UNSTABLE
+        from fpjax.stability import UNDETERMINED, UNSTABLE
 
         g = np.asarray(ev["growth_rate"], float)
-        s["growth_rate_max"] = float(np.nanmax(g))  # the worst σ over the set
-        s[f"growth_rate_cvar{alpha:g}"] = cvar_np(np.nan_to_num(g, nan=np.inf), alpha)
-        s["growth_rate_median"] = float(np.nanmedian(g))
-        s["n_unstable"] = int(np.sum(np.asarray(ev["verdict"]) == UNSTABLE))
+        verdict = np.asarray(ev["verdict"])
+        # a loop that diverged has no σ (NaN) and is unstable: +inf; a σ the estimate could not
+        # resolve (NaN, undetermined) is no number: left out, and counted
+        g = np.where(np.isnan(g) & (verdict == UNSTABLE), np.inf, g)
+        known = g[~np.isnan(g)]
+        s["growth_rate_max"] = float(np.max(known))  # the worst σ over the set
+        s[f"growth_rate_cvar{alpha:g}"] = cvar_np(known, alpha)
+        s["growth_rate_median"] = float(np.median(known))
+        s["n_unstable"] = int(np.sum(verdict == UNSTABLE))
+        s["n_undetermined"] = int(np.sum(verdict == UNDETERMINED))
     return s
 
 
