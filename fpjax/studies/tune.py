@@ -583,9 +583,14 @@ def _nums(P, cap, tau):
                              st["sigma_weight"], st["sigma_margin"], P["dtype"])
 
 
-def _scales(st, J0):
-    """cap and tau from the initial costs where the spec leaves them None."""
-    fin = np.asarray(J0)[np.isfinite(np.asarray(J0))]
+def _scales(st, J0, diverged=None):
+    """cap and tau from the initial costs where the spec leaves them None: from the median
+    cost of the scenarios that did not diverge (a diverged scenario's tracking cost stops at
+    its divergence and says nothing of the scale; where most diverge it would make the
+    divergence barrier, a multiple of cap, worth nothing)."""
+    J0 = np.asarray(J0)
+    ok = np.isfinite(J0) & (True if diverged is None else ~np.asarray(diverged, bool))
+    fin = J0[ok] if ok.any() else J0[np.isfinite(J0)]
     med = float(np.median(fin)) if fin.size else 1.0
     cap = st["cap_factor"] * med if st["cap"] is None else st["cap"]
     tau = 0.1 * med if st["tau"] is None else st["tau"]
@@ -804,8 +809,8 @@ def run_tune(spec: TuneSpec, out_dir, *, names: Mapping | None = None,
     # while the loss of the initial values is traced, compiled and run here
     step = compile_ahead(tn.step.lower(tn.init(), key, data0))
     with cancel_on_error([step, *held["cache"].values()]):
-        _, (_, J0, _) = tn.loss(tn.init().z, key, data0)
-        cap, tau = _scales(st, J0)
+        _, (_, J0, div0) = tn.loss(tn.init().z, key, data0)
+        cap, tau = _scales(st, J0, div0)
         data = tu.Data(base_arr, _nums(P, cap, tau), P["lo"], P["hi"])
         t_train = time.perf_counter()  # the history's clock: the step's compile (or the rest
         tn = tn._replace(step=step.result())  # of it) is in its first entry, as before

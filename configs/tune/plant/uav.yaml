@@ -28,8 +28,11 @@ tune:
         da_rel: null
         db_rel: null
         h: [0.8, 1.2]               # true delay [s]
-        mass_rel: [-0.2, 0.2]       # true mass = (1 + mass_rel) x nominal
-        inertia_rel: [-0.2, 0.2]    # true inertias = (1 + inertia_rel) x nominal
+        # true mass and inertias = (1 + *_rel) x nominal. With the seed's gains the loop
+        # diverges within T = 40 s at a 5 % mass or inertia error (1 % does not): wider ranges
+        # leave most training scenarios diverged and nothing for the gradient to follow
+        mass_rel: [-0.01, 0.01]
+        inertia_rel: [-0.01, 0.01]
         disturbance:
           scale: [0.0, 2.0]         # multiplies the six constant disturbances
       disturbance: null
