@@ -3,6 +3,7 @@
     python benchmarks/bench_tune.py cost      # gradient step cost as a multiple of a forward pass
     python benchmarks/bench_tune.py memory    # remat: compiled temp memory, and a 10^3 x 10^5 step
     python benchmarks/bench_tune.py optuna    # gradient tuning vs Hydra's Optuna sweeper
+    python benchmarks/bench_tune.py optuna 200 150 0.1 _long_rev reverse   # RESULTS' rows
     python benchmarks/bench_tune.py lechappe  # [4] on the sine over a wide (kp, ki) grid
     python benchmarks/bench_tune.py all
 
@@ -177,20 +178,22 @@ def bench_memory_auto():
     return {"what": "planned temp memory, automatic remat block (reverse mode)", "rows": rows}
 
 
-def bench_optuna(n_trials=60, grad_steps=60, S=64, T=60.0, dt=1e-2, lr=0.05):
+def bench_optuna(n_trials=60, grad_steps=60, S=64, T=60.0, dt=1e-2, lr=0.05, grad_mode=None):
     """Best training objective reached vs wall time: fpjax-tune (adam, fixed batch) against
     Hydra's Optuna sweeper (TPE, mode=evaluate) on the same objective and scenarios."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     common = [f"tune.batch={S}", f"T={T}", f"dt={dt}", "tune.cap=3000", "tune.tau=3.0",
               "tune.seed=0"]
     res = {"what": "gradient tuning vs Optuna sweeper", "S": S, "T": T, "dt": dt,
-           "grad_steps": grad_steps, "lr": lr, "n_trials": n_trials}
+           "grad_steps": grad_steps, "lr": lr, "n_trials": n_trials,
+           "grad_mode": grad_mode or "default"}
     gdir = ROOT / "outputs" / "bench_tune" / "grad_run"  # run dirs stay out of git
     t0 = time.time()
     cmd = [sys.executable, "-m", "fpjax.cli.tune", "controller.r=1", "controller.p0=2",
            "tune/params=gains_observer", f"tune.steps={grad_steps}", "tune.fresh=false",
            f"tune.optimizer.learning_rate={lr}",
-           "tune.log_every=10", "eval.n=64", "plots=false", f"hydra.run.dir={gdir}"] + common
+           "tune.log_every=10", "eval.n=64", "plots=false", f"hydra.run.dir={gdir}"] + common \
+        + ([f"tune.grad_mode={grad_mode}"] if grad_mode else [])
     subprocess.run(cmd, check=True, env=env, cwd=ROOT)
     grad_total = time.time() - t0
     h = json.loads((gdir / "history.json").read_text())
@@ -368,7 +371,8 @@ def main(argv):
         gs = int(argv[3]) if len(argv) > 3 else 60
         lr = float(argv[4]) if len(argv) > 4 else 0.05
         tag = argv[5] if len(argv) > 5 else ""
-        res = bench_optuna(n_trials=n, grad_steps=gs, lr=lr)
+        mode = argv[6] if len(argv) > 6 else None  # reverse | forward (default: fpjax-tune's)
+        res = bench_optuna(n_trials=n, grad_steps=gs, lr=lr, grad_mode=mode)
         (OUT / f"tune_optuna{tag}.json").write_text(json.dumps(res, indent=1))
         if tag:
             os.replace(OUT / "tune_vs_optuna.png", OUT / f"tune_vs_optuna{tag}.png")

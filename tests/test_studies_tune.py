@@ -273,3 +273,18 @@ def test_tuned_config_pins_the_controller_settings_it_was_tuned_with():
         assert ctl["kp"] == 1e-3 and ctl["ki"] == 2e-3 and ctl["r"] == 1
         assert ("p0" in ctl) == has_p0 and ctl.get("p0", 2.0) == 2.0
         assert "ft" not in ctl and "h" not in ctl and "h_ratio" not in ctl
+
+
+def test_barrier_scale_comes_from_the_scenarios_that_did_not_diverge():
+    """cap and tau scale with the median initial cost of the scenarios that did not diverge:
+    a diverged scenario's tracking cost stops at its divergence (near 0 when it diverges
+    early), and where most diverge it would make the barrier worth nothing."""
+    from fpjax.studies.tune import _scales
+
+    st = {"cap": None, "tau": None, "cap_factor": 10.0}
+    J0 = np.array([1e-15] * 9 + [2.0, 4.0, 6.0])
+    div = np.array([True] * 9 + [False] * 3)
+    cap, tau = _scales(st, J0, div)
+    assert cap == pytest.approx(40.0) and tau == pytest.approx(0.4)
+    assert _scales(st, J0)[0] == pytest.approx(1e-14)  # (without the flags: every cost)
+    assert _scales({**st, "cap": 3000.0, "tau": 3.0}, J0, div) == (3000.0, 3.0)
