@@ -635,5 +635,20 @@ def test_a_study_with_the_users_config_dir_keeps_both_on_the_search_path(tmp_pat
                               "job"]
     assert _argv([f"--config-dir={tmp_path}", "+tuned=tuned"]) == [
         "--config-dir", str(tmp_path), "+tuned=tuned"]
+    # a group of the user's directory names the output directory with its file's hash: each
+    # tuning run's sweep gets its own directory
+    import hashlib
+
+    from fpjax.cli.sweep import dirname
+
+    for text in ("controller: {kp: 0.001}\n", "controller: {kp: 0.002}\n"):
+        (tmp_path / "tuned").mkdir(exist_ok=True)
+        (tmp_path / "tuned" / "tuned.yaml").write_text(text)
+        _argv(["study=mc_table2", "--config-dir", str(tmp_path), "+tuned=tuned"])
+        tag = hashlib.sha1(text.encode()).hexdigest()[:8]
+        assert dirname(["+tuned=tuned", "sweep.samples=8"]) == \
+            f"tuned=tuned@{tag},sweep.samples=8"
+    _argv(["study=mc_table2"])  # no user directory: plain names again
+    assert dirname(["+tuned=tuned"]) == "tuned=tuned"
     with pytest.raises(SystemExit):
         _argv(["study=mc_table2", "--config-dir", str(tmp_path / "nowhere")])

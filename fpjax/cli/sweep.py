@@ -51,7 +51,10 @@ DIRNAME_EXCLUDE = ("sweep.chunk", "sweep.chunk_mb", "sweep.progress", "sweep.dev
 def dirname(overrides) -> str:
     """Output sub-directory named by the command-line overrides (sorted, ``k=v,k=v``); a long
     value (an inline axes mapping, say) becomes a short hash, so the name stays readable and a
-    rerun of the same command finds the same directory. Report options are left out."""
+    rerun of the same command finds the same directory. Report options are left out. A config
+    group taken from the user's ``--config-dir`` (``+tuned=tuned`` from a tuning run) carries a
+    short hash of its file's text (``tuned=tuned@1a2b3c4d``): each tuning run's sweep gets a
+    directory of its own."""
     import hashlib
 
     parts = []
@@ -60,11 +63,20 @@ def dirname(overrides) -> str:
         k = key.lstrip("+~")
         if k in DIRNAME_EXCLUDE or k.startswith("report.") or k.startswith("hydra."):
             continue
+        user = os.environ.get(USER_CONFIG_DIR_ENV)
+        src = Path(user) / k / f"{val}.yaml" if user and "." not in k else None
         val = val.replace("/", "_").replace(" ", "")
         if len(val) > 32:
             val = "h" + hashlib.sha1(val.encode()).hexdigest()[:8]
+        if src is not None and src.is_file():
+            val += "@" + hashlib.sha1(src.read_bytes()).hexdigest()[:8]
         parts.append(f"{k}={val}")
     return ",".join(parts) or "default"
+
+
+# the user's --config-dir beside a ready study (set by _argv for dirname; inherited by the
+# processes of a launcher)
+USER_CONFIG_DIR_ENV = "FPJAX_SWEEP_USER_CONFIG_DIR"
 
 
 if not OmegaConf.has_resolver("fpjax_dirname"):
@@ -329,6 +341,7 @@ def _argv(argv: list[str]) -> list[str]:
     multi = [a for a in argv if a in ("-m", "--multirun")]
     argv = multi[:1] + [a for a in argv if a not in ("-m", "--multirun")]
     out, chosen, user_dir = [], None, None
+    os.environ.pop(USER_CONFIG_DIR_ENV, None)  # (this command's own, set below)
     it = iter(argv)
     for a in it:
         m = re.fullmatch(r"\+?study=(.*)", a)
@@ -347,6 +360,8 @@ def _argv(argv: list[str]) -> list[str]:
     if user_dir is None:
         return ["--config-dir", sweeps_dir()] + out
     if chosen is None:
+        if Path(user_dir).expanduser().is_dir():
+            os.environ[USER_CONFIG_DIR_ENV] = str(Path(user_dir).expanduser().resolve())
         return ["--config-dir", user_dir] + out
     # a ready study is a primary config of sweeps/; a directory of the user's (a tuned config:
     # +tuned=<name>) joins the search path beside it (Hydra takes one --config-dir only)
@@ -357,6 +372,7 @@ def _argv(argv: list[str]) -> list[str]:
     if not found.is_dir():
         fail(FpjaxInputError(f"--config-dir {user_dir}: no such directory (give the directory "
                              "that holds your config group, e.g. a tuning run's directory)"))
+    os.environ[USER_CONFIG_DIR_ENV] = str(found)
     # (next to the user's overrides: argparse takes one run of them, so an option given after
     # them, ``--cfg job``, must stay after this one too)
     at = max((i + 1 for i, a in enumerate(out) if "=" in a and not a.startswith("-")
