@@ -824,7 +824,10 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
         j = Job(d)
         first = next((k for k in jobs if k.manifest["fingerprint"] == j.manifest["fingerprint"]),
                      None)
-        (jobs.append(j) if first is None else same.append((j, first)))
+        if first is None:
+            jobs.append(j)
+        else:
+            same.append((j, first))
     if not jobs:
         raise FileNotFoundError("no finished sweep (manifest.json + results.npz) found")
     _labels(jobs)
