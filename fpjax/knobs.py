@@ -159,6 +159,9 @@ class Knob:
     def check_array(self, arr, where: str = "") -> None:
         """Range and finiteness of a batch column (or a scalar) of this knob."""
         a = np.asarray(arr)
+        if self.kind in ("float", "vector", "int", "seed") and a.dtype.kind not in "biuf":
+            raise self.error(arr, "must be a number" + (" or a list of numbers"
+                                                         if self.kind == "vector" else ""), where)
         if self.kind in ("float", "vector"):
             self._finite(a.astype(float), arr, where)
         if self.kind in ("int", "seed") and a.dtype.kind == "f" and np.any(a != np.round(a)):
@@ -277,8 +280,7 @@ class KnobTable:
         groups = set(groups)
         unknown = self.unknown(values)
         if unknown:
-            raise KeyError(f"unknown {what} setting(s) {unknown}; known settings: "
-                           f"{list(self.numeric)}")
+            raise KeyError(unknown_message(unknown, list(self.numeric), what))
         self.check_groups(values, groups)
         out = self.defaults(groups)
         out.update(values)
@@ -356,3 +358,14 @@ class KnobTable:
 def show(value) -> str:
     """A value as messages show it (``[1,2]`` for a list)."""
     return _show(value)
+
+
+def unknown_message(unknown: Sequence[str], known: Sequence[str], what: str) -> str:
+    """The message for settings no table knows: each with its closest known names, then every
+    known one."""
+    import difflib
+
+    near = {u: difflib.get_close_matches(u, known, n=2, cutoff=0.6) for u in unknown}
+    hint = "; ".join(f"{u}: did you mean {' or '.join(n)}?" for u, n in near.items() if n)
+    return (f"unknown {what} setting(s) {list(unknown)}" + (f" ({hint})" if hint else "")
+            + f"; known settings: {list(known)}")

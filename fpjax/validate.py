@@ -401,7 +401,12 @@ def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
 def check_values(values: dict, where: str = "") -> None:
     """Every knob value finite (config keys in the message)."""
     for key, val in values.items():
-        arr = np.asarray(val, dtype=float) if not isinstance(val, (int, np.integer)) else None
+        try:
+            arr = np.asarray(val, dtype=float) if not isinstance(val, (int, np.integer)) \
+                else None
+        except (TypeError, ValueError):
+            raise FpjaxInputError(f"{key} = {val!r}{where} is not a number: set {key} to a "
+                                  "number (or, for a vector setting, a list of numbers)") from None
         if arr is not None and not np.all(np.isfinite(arr)):
             raise FpjaxInputError(f"{key} = {val!r}{where} is not a finite number: set {key} to a "
                                   "finite value in the config or on the command line")

@@ -132,3 +132,17 @@ def test_a_new_family_is_one_registration():
             families.register(Motor2())
     finally:
         families._REGISTRY.pop("motor2")
+
+
+def test_python_errors_name_the_setting_and_the_schemes_own_knobs():
+    """From Python, as from the CLI: a value that is no number names its setting; an unknown
+    name gets its closest known names, the scheme's own knobs among them."""
+    fam = families.get("scalar")
+    base = {"plant.a": -1 / 1.1, "plant.b": 894 / 1.1, "plant.h": 1.0,
+            "reference.levels": [700.0]}
+    with pytest.raises(FpjaxInputError, match=r"controller.p0 = 'half' is not a number"):
+        fam.make("proposed", {**base, "controller.p0": "half"}, controller__r=1)
+    with pytest.raises(KeyError, match=r"controller.fsp.tff: did you mean controller.fsp.tf"):
+        fam.make("filtered_smith", {**base, "controller.fsp.tff": 0.3})
+    with pytest.raises(KeyError, match=r"did you mean controller.p0"):
+        fam.make("proposed", {**base, "controller.p00": 1.0}, controller__r=1)

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fpjax.knobs import Knob, KnobTable
+from fpjax.knobs import Knob, KnobTable, unknown_message
 from fpjax.validate import FpjaxInputError, capacity_for
 
 
@@ -450,6 +450,11 @@ class WithSchemeKnobs(Family):
 
     def complete(self, values, structure=None):
         rest, own = self._split(values)
+        unknown = self.base.table.unknown(rest)
+        if unknown:  # (the message lists the scheme's own knobs beside the family's)
+            raise KeyError(unknown_message(
+                unknown, list(self.base.table.numeric) + list(self.own.numeric),
+                f"{self.base.name} scenario (scheme {self.scheme_obj.name})"))
         out = self.base.complete(rest, structure)
         out.update(self.own.complete(own, what=f"scheme {self.scheme_obj.name}"))
         return out
