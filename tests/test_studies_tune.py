@@ -288,3 +288,22 @@ def test_barrier_scale_comes_from_the_scenarios_that_did_not_diverge():
     assert cap == pytest.approx(40.0) and tau == pytest.approx(0.4)
     assert _scales(st, J0)[0] == pytest.approx(1e-14)  # (without the flags: every cost)
     assert _scales({**st, "cap": 3000.0, "tau": 3.0}, J0, div) == (3000.0, 3.0)
+
+
+def test_tuned_config_of_an_imported_scheme_names_it_by_its_import_path(monkeypatch):
+    """A scheme the CLI imported (``controller._target_``) has no controller config to
+    override: tuned.yaml names it by the same import path (``fpjax-sim --config-dir <run>
+    +tuned=tuned`` then finds it); a scheme known by name keeps the override."""
+    import yaml
+
+    from fpjax import schemes
+
+    monkeypatch.setattr(schemes, "_IMPORTED", {})
+    fam = families.get("scalar")
+    P = {"family": fam, "scheme": "smith", "structure": {
+        "controller.r": 1, "controller.gain_rule": "binomial", "controller.disturbance": "sanz"}}
+    assert "override /controller: smith" in st.tuned_yaml(P, {"controller.kp": 1e-3}, "t")
+    schemes.resolve("fpjax.schemes.classic.smith:SMITH")
+    text = st.tuned_yaml(P, {"controller.kp": 1e-3}, "t")
+    assert "override /controller" not in text
+    assert yaml.safe_load(text)["controller"]["_target_"] == "fpjax.schemes.classic.smith:SMITH"

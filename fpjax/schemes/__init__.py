@@ -226,7 +226,17 @@ def resolve(path: str, where: str = "controller._target_") -> Scheme:
     check_scheme(obj, f" ({where}={path})")
     if _REGISTRY.get(obj.name) is not obj:
         register(obj, replace=obj.name not in BUILTIN)
+    _IMPORTED[obj.name] = path
     return obj
+
+
+_IMPORTED: dict = {}  # scheme name -> the import path it was resolved from (resolve)
+
+
+def import_path(name: str) -> str | None:
+    """The import path the scheme ``name`` was resolved from (:func:`resolve`, the CLI's
+    ``controller._target_``), or None (a built-in, or one registered from Python)."""
+    return _IMPORTED.get(str(name))
 
 
 def get(name, where: str = "controller") -> Scheme:

@@ -738,6 +738,8 @@ def tuned_yaml(P, values: Mapping, note: str) -> str:
     and the controller's other settings (those its loop reads) they were tuned for."""
     import yaml
 
+    from fpjax import schemes
+
     s = P["structure"]
     # the controller's other settings as they were during tuning (a tuned gain is tuned for
     # them: the observer pole of tune.yaml, not the scheme's own default), those the loop reads;
@@ -756,6 +758,11 @@ def tuned_yaml(P, values: Mapping, note: str) -> str:
             d = d.setdefault(p, {})
         d[parts[-1]] = ([float(x) for x in np.ravel(v)] if np.ndim(v) else float(v))
     ctl = nested.setdefault("controller", {})
+    # a scheme the CLI imported (controller._target_) has no controller config to override:
+    # the tuned file names it by the same import path
+    path = schemes.import_path(P["scheme"])
+    if path is not None:
+        nested["controller"] = ctl = {"_target_": path, **ctl}
     # The structure the values were tuned for (observer order, gain rule) travels with them.
     ctl.setdefault("r", int(s["controller.r"]))
     ctl.setdefault("gain_rule", str(s["controller.gain_rule"]))
@@ -765,9 +772,11 @@ def tuned_yaml(P, values: Mapping, note: str) -> str:
     extra = f"\n  - override /estimator: {est}" if est != "none" else ""
     if P["family"].plant_config:
         extra = f"\n  - override /plant: {P['family'].plant_config}" + extra
+    head = "" if path is not None else f"\n  - override /controller: {P['scheme']}"
+    defaults = head + extra
     return (f"# @package _global_\n# {note}\n# use: fpjax-sim --config-dir <this run dir> "
-            f"+tuned=<name>   (also fpjax-sweep)\ndefaults:\n  - override /controller: "
-            f"{P['scheme']}{extra}\n\n{body}")
+            f"+tuned=<name>   (also fpjax-sweep)\n"
+            + (f"defaults:{defaults}\n" if defaults else "") + f"\n{body}")
 
 
 def run_tune(spec: TuneSpec, out_dir, *, names: Mapping | None = None,
