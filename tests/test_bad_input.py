@@ -126,6 +126,9 @@ SIM = [
     (['plant=uav', 'controller=proposed', 'dt=0'], 'dt'),
     (['+plant.hh=1'], 'plant.hh is not a setting of plant family scalar (did you mean plant.h'),
     (['+controller.foo=2'], 'controller.foo is not a setting of plant family scalar'),
+    (['controller=smith', '+controller.fsp.tf=0.3'],
+     'controller.fsp.tf is a setting of scheme filtered_smith, not of the configured controller '
+     'smith: choose controller=filtered_smith'),
     (['plant=uav', 'controller=proposed', '+plant.hh=1'], 'plant.hh is not a setting of plant family uav'),
     (['controller=proposed', 'controller.disturbance=finite_time', 'estimator=gradient'], 'controller.disturbance=finite_time with an online delay estimator'),
 ]

@@ -225,10 +225,13 @@ def carried_presets(family, overrides=None, swept=(), multirun=None) -> tuple:
                  if k not in given and k not in set(swept))
 
 
-def check_unknown(kind: "ConfigKind", cfg: DictConfig) -> None:
+def check_unknown(kind: "ConfigKind", cfg: DictConfig, configured=()) -> None:
     """Refuse settings the plant family does not have (a ``+plant.hh=1`` would otherwise be
-    ignored in silence): every leaf of the groups the family owns must be one of its knobs."""
+    ignored in silence): every leaf of the groups the family owns must be one of its knobs. A
+    knob of another scheme than the ``configured`` ones is named as such."""
     import difflib
+
+    from fpjax import schemes
 
     known = set(kind.table.names) | set(META_KEYS)
     for group in kind.family.config_groups:
@@ -239,6 +242,13 @@ def check_unknown(kind: "ConfigKind", cfg: DictConfig) -> None:
             if OmegaConf.select(cfg, path, default=None) is None:
                 continue  # null: not set
             if path not in known and not any(k.startswith(path + ".") for k in known):
+                owners = [n for n in schemes.names(kind.family.name)
+                          if path in {k.name for k in schemes.get(n).knobs}]
+                if owners:
+                    raise FpjaxInputError(
+                        f"{path} is a setting of scheme {' and '.join(owners)}, not of the "
+                        f"configured controller {' / '.join(configured) or '(none)'}: choose "
+                        f"controller={owners[0]}, or remove {path}")
                 near = difflib.get_close_matches(path, sorted(known), n=2, cutoff=0.6)
                 raise FpjaxInputError(
                     f"{path} is not a setting of plant family {kind.name}"
@@ -338,7 +348,7 @@ def check_cfg(cfg: DictConfig, schemes: list[str], kind: "ConfigKind | None" = N
                               "nothing, n keeps every n-th step)")
     if rec:  # the CLIs run per-step delay lines: no block to fit
         check_record_every(rec, T, dt)
-    check_unknown(kind, cfg)
+    check_unknown(kind, cfg, schemes)
     structure = kind.structure(cfg)  # types and ranges of the structural settings
     kind.family.check_structure(structure, [s for s in schemes if s in kind.schemes])
 
