@@ -97,8 +97,9 @@ def spec_from_cfg(cfg: DictConfig, overrides=None, log=_note):
     sim = cfg.get("sim", None) or {}
     describe = {k: OmegaConf.select(cfg, k, default=None)
                 for k in ("plant.name", "reference.name")}
-    return ExperimentSpec(
-        family=kind.family, schemes=schemes, values=values, structure=structure,
+    return ExperimentSpec(  # (one scheme as substituted above: the notice is said once)
+        family=kind.family, schemes=compared[0] if isinstance(schemes, str) else schemes,
+        values=values, structure=structure,
         variants=variants, T=cfg.T, record_every=int(cfg.get("record_every", 0) or 0),
         stability=sim.get("stability", "auto"), dtype=str(cfg.get("dtype", "float64")),
         plots=cfg.get("plots", True), name=cfg.get("name", None), notes=cfg.get("notes", None),
