@@ -158,3 +158,16 @@ def test_an_added_group_that_is_not_on_the_search_path_is_refused():
                        ["+tuned=tuned"])
     check_added_groups(OmegaConf.create({"sweep": {"axes": {"x": [1]}}}),
                        ["+sweep.axes.x=[values,1]", "T=2"])
+
+
+def test_compare_takes_a_scheme_by_import_path_as_controller_target_does():
+    """``compare=[truncated,my_lab.schemes.my_predictor]``: an entry with a module path is
+    imported and registered like ``controller._target_``; a name stays a name; a path that does
+    not resolve is refused naming ``compare``."""
+    from fpjax.cli.sim import _compared
+    from fpjax.validate import FpjaxInputError
+
+    assert _compared("fpjax.schemes.classic.smith:SMITH") == "smith"
+    assert _compared("truncated") == "truncated"
+    with pytest.raises(FpjaxInputError, match=r"compare=fpjax.schemes.classic.smith:NOPE"):
+        _compared("fpjax.schemes.classic.smith:NOPE")

@@ -79,7 +79,9 @@ def spec_from_cfg(cfg: DictConfig, overrides=None, log=_note):
 
     check_run(cfg)
     kind = plant_kind(cfg)
-    schemes = [str(s) for s in cfg.compare] if cfg.get("compare") else scheme_of(cfg)
+    # a compared scheme by name or, like controller._target_, by its import path
+    schemes = ([_compared(str(s)) for s in cfg.compare] if cfg.get("compare")
+               else scheme_of(cfg))
     compared = scheme_list(ExperimentSpec(family=kind.family, schemes=schemes),
                            CONFIG_NAMES, log)
     kind.check(cfg, compared)
@@ -105,6 +107,16 @@ def spec_from_cfg(cfg: DictConfig, overrides=None, log=_note):
         plots=cfg.get("plots", True), name=cfg.get("name", None), notes=cfg.get("notes", None),
         describe={k: str(v) for k, v in describe.items() if v is not None},
         carried=carried_presets(kind.family, overrides))
+
+
+def _compared(entry: str) -> str:
+    """A ``compare=[...]`` entry's scheme name: a name as given, an import path
+    (``my_lab.schemes.my_predictor``) imported and registered (:func:`fpjax.schemes.resolve`)."""
+    from fpjax import schemes
+
+    if "." in entry or ":" in entry:
+        return schemes.resolve(entry, "compare").name
+    return entry
 
 
 def _with_cfgs(cfg: DictConfig, runs: list) -> list:
