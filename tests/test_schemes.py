@@ -154,7 +154,8 @@ def test_bad_schemes_are_refused_naming_the_setting(my_lab, tmp_path):
     with pytest.raises(FpjaxInputError, match="controller.mine.beta is not a setting"):
         plan(_cli_cfg("controller._target_=my_lab.schemes.my_predictor",
                       "+controller.mine.beta=1"))
-    with pytest.raises(FpjaxInputError, match="controller 'my_predictor' for plant=uav"):
+    with pytest.raises(FpjaxInputError,
+                       match="controller 'my_predictor' does not run on plant family uav"):
         plan(_cli_cfg("controller._target_=my_lab.schemes.my_predictor", "plant=uav"))
 
 

@@ -302,10 +302,15 @@ def dtype_of(cfg: DictConfig):
 def check_cfg(cfg: DictConfig, schemes: list[str], kind: "ConfigKind | None" = None) -> None:
     """Reject bad settings before compiling; messages name the key and the fix."""
     kind = plant_kind(cfg) if kind is None else kind
+    from fpjax import schemes as registry
+
     for s in schemes:
         if s not in kind.schemes:
+            runs = (list(registry.get(s).families) if s in registry.names() else None)
+            why = (f"controller {s!r} does not run on plant family {kind.family.name} (its "
+                   f"families: {runs})" if runs is not None else f"unknown controller {s!r}")
             raise FpjaxInputError(
-                f"unknown controller {s!r} for plant={cfg.plant.get('name', kind.name)}: choose "
+                f"{why} for plant={cfg.plant.get('name', kind.name)}: choose "
                 f"controller=<name> (or compare=[...]) from {sorted(kind.schemes)}")
     dt, T = cfg.get("dt"), cfg.get("T")
     for key, val in (("dt", dt), ("T", T), ("h_max", cfg.get("h_max"))):
