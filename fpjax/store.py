@@ -547,14 +547,11 @@ class Store:
                                    *rng(c), chunk)
         bar = Progress(S, total, len(done), sum(rng(c)[1] - rng(c)[0] for c in done),
                        enabled=progress and bool(mine))
-        compiled = [prepare is None]
 
         def compute(c):
-            nonlocal fn
-            if not compiled[0]:  # (the first chunk this call computes)
-                fn = prepare(take_rows({k: np.asarray(v) for k, v in columns.items()}, 0,
-                                       min(chunk, S), chunk))
-                compiled[0] = True
+            nonlocal fn, prepare
+            if prepare is not None:  # (the first chunk this call computes)
+                fn, prepare = prepare(rows(0)), None
             lo, hi = rng(c)
             res = fn(rows(c))
             res = {k: np.asarray(v)[: hi - lo] for k, v in res.items()}

@@ -58,12 +58,12 @@ def dirname(overrides) -> str:
     import hashlib
 
     parts = []
+    user = os.environ.get(USER_CONFIG_DIR_ENV)
     for o in sorted(str(x) for x in (overrides or [])):
         key, _, val = o.partition("=")
         k = key.lstrip("+~")
         if k in DIRNAME_EXCLUDE or k.startswith("report.") or k.startswith("hydra."):
             continue
-        user = os.environ.get(USER_CONFIG_DIR_ENV)
         src = Path(user) / k / f"{val}.yaml" if user and "." not in k else None
         val = val.replace("/", "_").replace(" ", "")
         if len(val) > 32:
