@@ -36,6 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from fpjax.cache import lookups
+
 from fpjax.simulate import simulate_batch
 
 AXIS = "batch"
@@ -134,7 +136,8 @@ def compile_ahead(lowered) -> Future:
     Python's lock, moves (a compile-time setting made for the caller's thread alone, such as a
     ``with jax.log_compiles():`` block, does not reach it: set those with
     ``jax.config.update``). At most as many compiles run at once as this process may use CPU
-    cores."""
+    cores. ``.info["from_cache"]`` of the future, once it is done: True when the program was
+    loaded from the persistent compilation cache (:mod:`fpjax.cache`) instead of compiled."""
     global _POOL, _POOL_PID
     with _POOL_LOCK:
         if _POOL is None or _POOL_PID != os.getpid():
@@ -143,7 +146,18 @@ def compile_ahead(lowered) -> Future:
             _POOL = ThreadPoolExecutor(max_workers=max(1, cores),
                                        thread_name_prefix="fpjax-compile")
             _POOL_PID = os.getpid()
-    return _POOL.submit(lowered.compile)
+    info: dict = {}
+
+    def job():
+        asked, found = lookups()
+        out = lowered.compile()
+        asked, found = lookups()[0] - asked, lookups()[1] - found
+        info["from_cache"] = asked > 0 and found == asked
+        return out
+
+    future = _POOL.submit(job)
+    future.info = info
+    return future
 
 
 @contextlib.contextmanager

@@ -32,12 +32,13 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
+import threading
 import warnings
 from pathlib import Path
 
 import jax
 
-__all__ = ["CacheWarning", "configure", "info", "default_root", "version_key",
+__all__ = ["CacheWarning", "configure", "info", "lookups", "default_root", "version_key",
            "MIN_COMPILE_SECS", "DEFAULT_MAX_MB"]
 
 #: programs compiled faster than this [s] are not written: loading them would save little, and
@@ -48,6 +49,25 @@ DEFAULT_MAX_MB = 1024
 
 _OFF = {"0", "false", "no", "off", "none", "disable", "disabled"}
 _state: dict = {"dir": None, "reason": "not configured"}
+
+
+_ASKED = "/jax/compilation_cache/compile_requests_use_cache"
+_FOUND = "/jax/compilation_cache/cache_hits"
+_counts = threading.local()
+
+
+def _count(event: str, **_kwargs) -> None:
+    if event in (_ASKED, _FOUND):
+        setattr(_counts, event, getattr(_counts, event, 0) + 1)
+
+
+jax.monitoring.register_event_listener(_count)
+
+
+def lookups() -> tuple[int, int]:
+    """``(asked, found)``: how many compiles on the calling thread so far looked their
+    program up in the persistent cache, and how many found it there (loaded, not compiled)."""
+    return getattr(_counts, _ASKED, 0), getattr(_counts, _FOUND, 0)
 
 
 class CacheWarning(UserWarning):
@@ -159,11 +179,25 @@ def _prune(root: Path, limit: int) -> None:
             pass
 
 
-def _jax_off() -> None:
+def _reset_jax_cache() -> None:
+    """JAX's cache object closed (reopened on next use), without its INFO line, which a CLI
+    whose logging shows INFO would print on every start."""
+    import logging
+
     from jax.experimental.compilation_cache import compilation_cache as cc
 
+    logger = logging.getLogger("jax._src.compilation_cache")
+    level = logger.level
+    logger.setLevel(logging.WARNING)
+    try:
+        cc.reset_cache()
+    finally:
+        logger.setLevel(level)
+
+
+def _jax_off() -> None:
     jax.config.update("jax_enable_compilation_cache", False)
-    cc.reset_cache()
+    _reset_jax_cache()
 
 
 def configure(cache_dir=None) -> Path | None:
@@ -175,8 +209,6 @@ def configure(cache_dir=None) -> Path | None:
     created or written warns (``CacheWarning``) and leaves the cache off: nothing is raised.
     Takes effect for the next compile, also after earlier compiles in this process.
     """
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
     root = _root(cache_dir)
     if root is None:
         _jax_off()
@@ -196,7 +228,7 @@ def configure(cache_dir=None) -> Path | None:
     if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECS)
     if _state["dir"] != str(path):
-        cc.reset_cache()  # a cache JAX already opened elsewhere is closed; reopened on next use
+        _reset_jax_cache()  # a cache JAX already opened elsewhere is closed; reopened on next use
     jax.config.update("jax_enable_compilation_cache", True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     _state.update(dir=str(path), reason="on")

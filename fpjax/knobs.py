@@ -313,6 +313,17 @@ class KnobTable:
             if k is not None:
                 k.check_array(v, where)
 
+    def check_one(self, values: Mapping, where: str = "") -> None:
+        """Values of one scenario: a scalar setting holds one number (a column of several
+        values belongs to a batch, not to one scenario)."""
+        for name, v in values.items():
+            k = self._by_name.get(name)
+            if k is not None and k.kind in ("float", "int", "seed", "bool") and np.size(v) > 1:
+                raise FpjaxInputError(
+                    f"{name}={_show(v)}{where}: one scenario takes one number for {name}: for "
+                    "several values build a batch (the family's make_batch with columns) or "
+                    "sweep it (an axis of fpjax.studies.SweepSpec)")
+
     def coerce(self, values: Mapping, where: str = "") -> dict:
         """Each known value as its knob's type (see :meth:`Knob.coerce`)."""
         return {n: (self._by_name[n].coerce(v, where) if n in self._by_name else v)

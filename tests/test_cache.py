@@ -257,3 +257,32 @@ def test_where_the_cache_lives_is_not_part_of_a_sweeps_identity():
         cfgs[1].pop("cache_dir")
     fps = {plan_sweep(cli_sweep.build_spec(c)[0], log=None)["fingerprint"] for c in cfgs}
     assert len(fps) == 1
+
+
+def test_a_compile_says_whether_it_was_loaded_from_the_cache(tmp_path, restore_cache):
+    from fpjax.batch import compile_ahead
+
+    cache.configure(tmp_path / "c")
+    old = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    try:
+        fn = jax.jit(lambda x: jnp.cumsum(jnp.cos(x) * 3.0) - 0.5)
+        first = compile_ahead(fn.trace(jnp.arange(7.0)).lower())
+        first.result()
+        assert first.info["from_cache"] is False
+        jax.clear_caches()                       # the process forgets; the directory does not
+        again = compile_ahead(fn.trace(jnp.arange(7.0)).lower())
+        np.testing.assert_allclose(again.result()(jnp.arange(7.0)),
+                                   np.cumsum(np.cos(np.arange(7.0)) * 3.0) - 0.5)
+        assert again.info["from_cache"] is True
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", old)
+
+
+def test_switching_the_cache_prints_no_info_line(caplog, tmp_path, restore_cache):
+    import logging
+
+    with caplog.at_level(logging.INFO):           # a CLI's logging shows INFO
+        cache.configure(False)
+        cache.configure(tmp_path / "c")
+    assert not [r for r in caplog.records if "Resetting cache" in r.getMessage()]

@@ -146,3 +146,9 @@ def test_python_errors_name_the_setting_and_the_schemes_own_knobs():
         fam.make("filtered_smith", {**base, "controller.fsp.tff": 0.3})
     with pytest.raises(KeyError, match=r"did you mean controller.p0"):
         fam.make("proposed", {**base, "controller.p00": 1.0}, controller__r=1)
+    # several values of a scalar setting belong to a batch, not to one scenario's make
+    with pytest.raises(FpjaxInputError, match=r"one scenario takes one number for "
+                                              r"controller.p0.*make_batch"):
+        fam.make("proposed", {**base, "controller.p0": [1.0, 2.0]}, controller__r=1)
+    with pytest.raises(FpjaxInputError, match=r"one number for plant.h"):
+        fam.make("lechappe", {**base, "plant.h": np.array([0.5, 1.0])})

@@ -382,6 +382,7 @@ class Family:
         scheme = fam.scheme(scheme).name
         vals = fam.complete(dict(values or {}), s)
         fam.check_values(vals, s)
+        fam.table.check_one(vals)
         fam.check_used(vals, s, [scheme])
         params = fam.make_params(vals, dtype)
         fam.check_params(params, s, scheme, block=block)

@@ -112,7 +112,9 @@ def _run_and_assemble(p, out: Path, store, part, steal, progress, log) -> dict:
                                                                       p["structure"]))
         compiled = program.result()
         timing["compile_s"] = time.perf_counter() - t
-        log(f"fpjax-sweep: compiled in {timing['compile_s']:.1f} s")
+        log(f"fpjax-sweep: compiled in {timing['compile_s']:.1f} s"
+            + (" (loaded from the compilation cache)" if program.info.get("from_cache")
+               else ""))
         return compiled
 
     t0 = time.perf_counter()
