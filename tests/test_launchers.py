@@ -45,6 +45,37 @@ def test_launcher_configs_extend_the_plugins_and_set_per_job_memory(launcher, ta
         assert any("XLA_PYTHON_CLIENT_PREALLOCATE=false" in s for s in h.launcher.setup)
 
 
+def test_slurm_launchers_without_slurm_are_refused_with_the_fix(monkeypatch, capsys):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
+        cfg = compose("sweep", overrides=["hydra/launcher=fpjax_slurm_parts"],
+                      return_hydra_config=True)
+    GlobalHydra.instance().clear()
+    monkeypatch.setattr("shutil.which", lambda name: None)
+    with pytest.raises(SystemExit):
+        fpjax.cli.sweep.MultirunReport().on_multirun_start(config=cfg)
+    err = capsys.readouterr().err
+    assert "hydra/launcher=fpjax_slurm_parts submits the jobs to SLURM" in err
+    assert "fpjax_submitit_local" in err
+    monkeypatch.setattr("shutil.which", lambda name: "/usr/bin/srun")   # on a cluster: goes on
+    fpjax.cli.sweep.MultirunReport().on_multirun_start(config=cfg)
+
+
+def test_an_interpolation_that_does_not_resolve_names_its_setting(monkeypatch):
+    from omegaconf import OmegaConf
+
+    from fpjax.cli.common import check_interpolations
+    from fpjax.validate import FpjaxInputError
+
+    monkeypatch.delenv("SLURM_ARRAY_TASK_ID", raising=False)
+    cfg = OmegaConf.create({"sweep": {"part": "${oc.env:SLURM_ARRAY_TASK_ID}/4"}})
+    with pytest.raises(FpjaxInputError, match=r"sweep.part: .*Environment variable "
+                                              r"'SLURM_ARRAY_TASK_ID' not found.*sweep.part=0/4"):
+        check_interpolations(cfg)
+    monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "3")
+    check_interpolations(cfg)
+
+
 @pytest.mark.slow
 def test_submitit_local_multirun_of_three_controllers_aggregated(tmp_path, capsys):
     sweep_dir = tmp_path / "mr"

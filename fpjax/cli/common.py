@@ -9,6 +9,7 @@ anything compiles.
 from __future__ import annotations
 
 import math
+import re
 import sys
 from typing import Any
 
@@ -379,10 +380,28 @@ def start_job(cfg: DictConfig) -> None:
         overrides = []
     try:
         check_added_groups(cfg, overrides)
+        check_interpolations(cfg)
     except FpjaxInputError as err:
         fail(err)
     use_cache_setting(cfg)
     quiet_logs()
+
+
+def check_interpolations(cfg: DictConfig) -> None:
+    """Every ``${...}`` in the config resolves (an environment variable that is not set, a key
+    that does not exist), refused with the setting named instead of OmegaConf's traceback."""
+    from omegaconf.errors import InterpolationResolutionError
+
+    try:
+        OmegaConf.to_container(cfg, resolve=True)
+    except InterpolationResolutionError as err:
+        key = getattr(err, "full_key", "") or "a setting"
+        why = re.sub(r"^\w+ raised while resolving interpolation: ", "",
+                     str(getattr(err, "msg", "") or err).split("\n")[0]).strip('"')
+        hint = (": set that variable, or give the value itself (e.g. sweep.part=0/4 outside a "
+                "SLURM array job)" if "Environment variable" in why else
+                ": give the value itself, or an interpolation that resolves")
+        raise FpjaxInputError(f"{key}: its ${{...}} does not resolve ({why}){hint}") from None
 
 
 def check_added_groups(cfg: DictConfig, overrides) -> None:

@@ -284,7 +284,20 @@ def _hydra_main(cfg: DictConfig) -> float:
 
 class MultirunReport(Callback):
     """Hydra callback: after a multirun, one side-by-side report of all its jobs in the
-    multirun's directory (what ``fpjax-report <dir>`` writes)."""
+    multirun's directory (what ``fpjax-report <dir>`` writes). Before it, a SLURM launcher on a
+    machine without SLURM is refused with the fix (submitit's own error is a traceback)."""
+
+    def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
+        import shutil
+
+        launcher = config.hydra.get("launcher", None) or {}
+        if "slurm" in str(launcher.get("_target_", "")).lower() and not shutil.which("srun"):
+            choice = config.hydra.runtime.choices.get("hydra/launcher", "a SLURM launcher")
+            fail(FpjaxInputError(
+                f"hydra/launcher={choice} submits the jobs to SLURM, but this machine has no "
+                "srun (it is not a SLURM cluster's node): run the command on the cluster, or "
+                "run the jobs here with hydra/launcher=fpjax_submitit_local (or "
+                "fpjax_joblib)"))
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         from fpjax.studies.sweep.plan import REPORT_DEFAULTS
