@@ -43,6 +43,20 @@ def test_launcher_configs_extend_the_plugins_and_set_per_job_memory(launcher, ta
         assert h.launcher.tasks_per_node == 1  # one JAX process per job
     if launcher == "fpjax_slurm":
         assert any("XLA_PYTHON_CLIENT_PREALLOCATE=false" in s for s in h.launcher.setup)
+    else:  # local jobs run at once share the host devices out (the last flag given wins)
+        share = (fpjax.cli.sweep.cores_per_job(h.launcher.n_jobs) if launcher == "fpjax_joblib"
+                 else h.launcher.cpus_per_task)
+        count = env.XLA_FLAGS.split("--xla_force_host_platform_device_count=")[-1].split()[0]
+        assert int(count) == share
+
+
+def test_local_jobs_share_the_host_devices_out(monkeypatch):
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    monkeypatch.delenv("FPJAX_CPU_DEVICES", raising=False)
+    share = fpjax.cli.sweep.cores_per_job
+    assert (share(2), share(3), share(16), share(-1), share(-2), share(-9)) == (4, 2, 1, 1, 1, 8)
+    monkeypatch.setenv("FPJAX_CPU_DEVICES", "4")
+    assert share(2) == 2
 
 
 def test_slurm_launchers_without_slurm_are_refused_with_the_fix(monkeypatch, capsys):

@@ -79,8 +79,21 @@ def dirname(overrides) -> str:
 USER_CONFIG_DIR_ENV = "FPJAX_SWEEP_USER_CONFIG_DIR"
 
 
+def cores_per_job(n_jobs) -> int:
+    """XLA host devices for each of ``n_jobs`` local jobs run at once (joblib's count: -1 one
+    per core, -2 all cores but one, ...): this machine's devices (``FPJAX_CPU_DEVICES`` or its
+    cores) shared out, at least one, so concurrent jobs do not each claim every core."""
+    cores = os.cpu_count() or 1
+    total = int(os.environ.get("FPJAX_CPU_DEVICES", cores))
+    n = int(n_jobs)
+    jobs = n if n > 0 else max(1, cores + 1 + n)
+    return max(1, total // jobs)
+
+
 if not OmegaConf.has_resolver("fpjax_dirname"):
     OmegaConf.register_new_resolver("fpjax_dirname", lambda ov: dirname(ov))
+if not OmegaConf.has_resolver("fpjax_cores_per_job"):
+    OmegaConf.register_new_resolver("fpjax_cores_per_job", cores_per_job)
 
 
 def _log(msg: str) -> None:

@@ -18,5 +18,6 @@ hydra:
       XLA_PYTHON_CLIENT_PREALLOCATE: "false"
       XLA_PYTHON_CLIENT_MEM_FRACTION: "0.45"   # about 1/n_jobs of one accelerator, with headroom
       # CPU: the concurrency-optimised scheduler of XLA CPU can deadlock on large batched
-      # closed loops (measured: proposed/du at >= 4000 scenarios per call)
-      XLA_FLAGS: ${oc.env:XLA_FLAGS,""} --xla_cpu_enable_concurrency_optimized_scheduler=false
+      # closed loops (measured: proposed/du at >= 4000 scenarios per call); each job's share
+      # of the host devices (cores / n_jobs; of a flag given twice XLA takes the last)
+      XLA_FLAGS: ${oc.env:XLA_FLAGS,""} --xla_force_host_platform_device_count=${fpjax_cores_per_job:${hydra.launcher.n_jobs}} --xla_cpu_enable_concurrency_optimized_scheduler=false

@@ -16,4 +16,5 @@ hydra:
     env_set:
       XLA_PYTHON_CLIENT_PREALLOCATE: "false"
       XLA_PYTHON_CLIENT_MEM_FRACTION: "0.45"
-      XLA_FLAGS: ${oc.env:XLA_FLAGS,""} --xla_cpu_enable_concurrency_optimized_scheduler=false
+      # one host device per core of the task (of a flag given twice XLA takes the last)
+      XLA_FLAGS: ${oc.env:XLA_FLAGS,""} --xla_force_host_platform_device_count=${hydra.launcher.cpus_per_task} --xla_cpu_enable_concurrency_optimized_scheduler=false
