@@ -448,6 +448,11 @@ def test_part_is_not_in_the_directory_name_nor_the_fingerprint():
 
     assert dirname(["T=3", "sweep.part=1/4"]) == dirname(["sweep.part=3/4", "T=3"]) == "T=3"
     assert dirname(["sweep.steal=false"]) == "default"
+    # a short inline mapping: no braces or colons in a path (hashed, as a long value is)
+    short = dirname(["sweep.axes={plant: {h: {values: [1]}}}"])
+    assert short.startswith("sweep.axes=h") and not set("{}: ") & set(short)
+    assert dirname(["sweep.axes.plant.h=[linspace,0.5,1.5,21]"]) == \
+        "sweep.axes.plant.h=[linspace,0.5,1.5,21]"
     fps = {plan(_cfg(f"sweep.part={p}"))["fingerprint"] for p in ("0/4", "3/4")}
     assert fps == {plan(_cfg())["fingerprint"]}
 

@@ -50,7 +50,8 @@ DIRNAME_EXCLUDE = ("sweep.chunk", "sweep.chunk_mb", "sweep.progress", "sweep.dev
 
 def dirname(overrides) -> str:
     """Output sub-directory named by the command-line overrides (sorted, ``k=v,k=v``); a long
-    value (an inline axes mapping, say) becomes a short hash, so the name stays readable and a
+    value, or one with characters a path should not hold (an inline axes mapping, say), becomes
+    a short hash, so the name stays readable and a
     rerun of the same command finds the same directory. Report options are left out. A config
     group taken from the user's ``--config-dir`` (``+tuned=tuned`` from a tuning run) carries a
     short hash of its file's text (``tuned=tuned@1a2b3c4d``): each tuning run's sweep gets a
@@ -66,7 +67,7 @@ def dirname(overrides) -> str:
             continue
         src = Path(user) / k / f"{val}.yaml" if user and "." not in k else None
         val = val.replace("/", "_").replace(" ", "")
-        if len(val) > 32:
+        if len(val) > 32 or any(c in val for c in '{}:*?"<>|\\'):  # not portable in a path
             val = "h" + hashlib.sha1(val.encode()).hexdigest()[:8]
         if src is not None and src.is_file():
             val += "@" + hashlib.sha1(src.read_bytes()).hexdigest()[:8]
