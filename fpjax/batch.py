@@ -114,8 +114,19 @@ def _mesh_of(devices) -> Mesh | None:
         return None
     if isinstance(devices, Mesh):
         return devices
-    if isinstance(devices, (int, np.integer)):
-        return None if int(devices) <= 1 else local_mesh(jax.local_devices()[:int(devices)])
+    if isinstance(devices, (int, np.integer)) and not isinstance(devices, (bool, np.bool_)):
+        have = len(jax.local_devices())
+        if not 1 <= int(devices) <= have:
+            raise ValueError(
+                f"devices={int(devices)}: this process has {have} device(s) "
+                f"({jax.local_devices()[0].platform}): give 1 to {have}, a list of devices or a "
+                "Mesh (more host CPU devices: XLA_FLAGS=--xla_force_host_platform_device_count=N "
+                "before JAX starts)")
+        return None if int(devices) == 1 else local_mesh(jax.local_devices()[:int(devices)])
+    if isinstance(devices, (str, bytes, bool, np.bool_, float)) or not all(
+            isinstance(d, jax.Device) for d in np.ravel(np.asarray(list(devices), object))):
+        raise ValueError(f"devices={devices!r} must be a device count, a list of devices "
+                         "(jax.devices()) or a Mesh")
     return local_mesh(devices)
 
 
@@ -243,8 +254,9 @@ def simulator(system, T: float, *, record_every: int = 0, checkpoint_every: int 
     shape; numeric values (delays, gains, references, ...) never recompile. A ``record_every``
     that records nothing (more than the run's steps) or does not fit the loop's delay block is
     refused here (:func:`fpjax.validate.check_record_every`)."""
-    from fpjax.validate import check_record_every
+    from fpjax.validate import check_horizon_steps, check_record_every
 
+    check_horizon_steps(T, system.dt)
     record_every = check_record_every(record_every, T, system.dt,
                                       block=getattr(system, "block", 0))
 
@@ -253,9 +265,32 @@ def simulator(system, T: float, *, record_every: int = 0, checkpoint_every: int 
                              checkpoint_every=checkpoint_every, stability=stability)
         return res.metrics, res.acc, res.trace
 
-    if devices is None:
-        return jax.jit(many)
-    return Batched(many, devices)
+    return Checked(jax.jit(many) if devices is None else Batched(many, devices), system)
+
+
+class Checked:
+    """A batched simulation ``fn`` whose calls (and ``lower``) first check concrete params on
+    the host with the loop's own ``check`` (:func:`fpjax.validate.check_run`: delays inside the
+    loop's buffer, finite values, ...), before anything runs; under a trace (inside a user's
+    ``jit``) values are unknown and nothing is checked. Everything else is ``fn``'s."""
+
+    def __init__(self, fn, system):
+        self.fn, self.system = fn, system
+
+    def __call__(self, params):
+        from fpjax.validate import check_run
+
+        check_run(self.system, params, batched=True)
+        return self.fn(params)
+
+    def lower(self, params, *args, **kwargs):
+        from fpjax.validate import check_run
+
+        check_run(self.system, params, batched=True)
+        return self.fn.lower(params, *args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.fn, name)
 
 
 # ------------------------------------------------------------------------------------------
@@ -287,8 +322,13 @@ def run_in_chunks(fn, batch, chunk: int, on_chunk=None, start_chunk: int = 0):
     out)`` is called after each chunk with host (NumPy) results. Returns the list of per-chunk
     host results (``None`` for chunks below ``start_chunk``, which are skipped).
     """
+    from fpjax.validate import whole_number
+
+    c = whole_number(chunk)
+    if c is None or c < 1:
+        raise ValueError(f"chunk={chunk!r} must be a whole number >= 1 (scenarios per call)")
     S = batch_size(batch)
-    chunk = max(1, min(int(chunk), S))
+    chunk = min(c, S)
     results = []
     for i, lo in enumerate(range(0, S, chunk)):
         if i < start_chunk:
@@ -307,6 +347,6 @@ def concat(results):
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *results)
 
 
-__all__ = ["AXIS", "Batched", "batch_size", "cancel_on_error", "compile_ahead", "concat",
+__all__ = ["AXIS", "Batched", "Checked", "batch_size", "cancel_on_error", "compile_ahead", "concat",
            "cut_rows", "global_mesh", "local_mesh", "pad_rows", "run_in_chunks", "shard", "simulator", "take_rows", "to_numpy",
            "vmapped"]

@@ -22,6 +22,7 @@ from jax import lax
 from fpjax import stability as stab
 from fpjax.loops.lti import ClosedLoop, Params
 from fpjax.types import pooled_expm
+from fpjax.validate import check_horizon_steps, check_run
 
 METRIC_NAMES = ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae", "ise", "diverged",
                 "t_diverge", "growth_rate", "growth_freq", "growth_tol", "verdict", "growth_note")
@@ -211,6 +212,10 @@ def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int 
     ``linear`` (default False) with ``homogeneous(params)`` says that the step is affine in its
     state and how to remove its exogenous signals.
 
+    Called with concrete params (not under a trace), a loop with its own ``check`` (the LTI
+    loops) checks them first (:func:`fpjax.validate.check_run`: delays inside its buffer, finite
+    values, ...), and ``T`` must hold at least one step.
+
     ``stability`` (:data:`STABILITY_OPTIONS`) also measures the growth rate σ, its frequency ω,
     a stability verdict and its note (:mod:`fpjax.stability`); ``"auto"`` (the default) when
     ``T`` is long enough for every delay the loop can hold (:func:`resolve_stability`). How
@@ -234,6 +239,8 @@ def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int 
     ``checkpoint_every`` groups the scan into blocks wrapped in ``jax.checkpoint``, so reverse
     mode stores one carry per block instead of one per step.
     """
+    check_horizon_steps(T, system.dt)
+    check_run(system, params)
     kw = dict(record_every=record_every, checkpoint_every=checkpoint_every)
     full = isinstance(stability, str) and stability == "full"
     if not resolve_stability(system, T, stability):

@@ -53,6 +53,27 @@ def check_positive(name: str, value, hint: str = ""):
         raise FpjaxInputError(f"{name} must be a finite number > 0, got {value!r}. {hint}".strip())
 
 
+def check_horizon_steps(T, dt: float, key: str = "T") -> float:
+    """``T`` a finite number of seconds holding at least one step of ``dt``."""
+    v = positive_number(T)
+    if v is None or round(v / float(dt)) < 1:
+        raise FpjaxInputError(f"{key}={T!r} must be a finite number of seconds of at least one "
+                              f"step (dt = {float(dt):g} s): e.g. {key}=20")
+    return v
+
+
+def check_run(system, params, *, batched: bool = False) -> None:
+    """What a simulation checks of its params before it runs: nothing under a trace (inside a
+    ``jit`` the values are not known), else the loop's own ``system.check(params, batched=)``
+    where it has one (the LTI loops: :func:`check_params` with their step, buffer, block and
+    disturbance predictor)."""
+    chk = getattr(system, "check", None)
+    if chk is None or any(isinstance(x, jax.core.Tracer)
+                          for x in jax.tree_util.tree_leaves(params)):
+        return
+    chk(params, batched=batched)
+
+
 def capacity_for(h_max: float, dt: float) -> int:
     """Delay-buffer slots needed for delays up to ``h_max`` at step ``dt``."""
     return int(math.floor(h_max / dt + 1e-9)) + 2
@@ -150,10 +171,13 @@ def check_delay(key: str, h, *, dt: float, capacity: int, h_max_key: str = "h_ma
     if np.any(h < 0):
         raise FpjaxInputError(f"{key} = {h.min():g}{where} must be >= 0 (a delay in seconds)")
     if np.any(h > h_cap + 1e-12):
+        fix = (f"build the loop with capacity >= {capacity_for(h.max(), dt)} (slots of dt)"
+               if h_max_key == "capacity" else
+               f"raise {h_max_key} to at least {h.max():g} (e.g. "
+               f"{h_max_key}={math.ceil(h.max() * 1.25 * 10) / 10:g})")
         raise FpjaxInputError(
             f"{key} = {h.max():g} s{where} is beyond the delay buffer, which holds delays up "
-            f"to {h_cap:g} s at dt = {dt:g}: raise {h_max_key} to at least {h.max():g} (e.g. "
-            f"{h_max_key}={math.ceil(h.max() * 1.25 * 10) / 10:g}), or lower {key}")
+            f"to {h_cap:g} s at dt = {dt:g}: {fix}, or lower {key}")
 
 
 def check_finite_time(L, eps, lam, *, r: int, names: dict | None = None,
@@ -392,9 +416,8 @@ def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
     if np.any((tf <= 0) | (tf > 1)):
         raise FpjaxInputError(f"tail_fraction must lie in (0, 1], got {tf}")
     BtB = np.asarray(model.B).reshape(-1, n, m)
-    for Bm in BtB:
-        if np.linalg.matrix_rank(Bm) < m:
-            raise FpjaxInputError("model B must have full column rank (B⁺ = (BᵀB)⁻¹Bᵀ is used)")
+    if np.any(np.linalg.matrix_rank(BtB) < m):  # every scenario's at once
+        raise FpjaxInputError("model B must have full column rank (B⁺ = (BᵀB)⁻¹Bᵀ is used)")
     return n, m
 
 

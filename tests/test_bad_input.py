@@ -132,7 +132,37 @@ SIM = [
      'smith: choose controller=filtered_smith'),
     (['plant=uav', 'controller=proposed', '+plant.hh=1'], 'plant.hh is not a setting of plant family uav'),
     (['controller=proposed', 'controller.disturbance=finite_time', 'estimator=gradient'], 'controller.disturbance=finite_time with an online delay estimator'),
+    (['controller=pi', 'estimator=timestamp', 'plant.delay.varying=true'], 'controller pi takes no online delay estimate'),
 ]
+
+
+@pytest.mark.parametrize("overrides, words", [
+    (['controller=lechappe', 'controller.disturbance=finite_time'],
+     "controller.disturbance=finite_time has no effect: controller lechappe has no disturbance "
+     "predictor"),
+    (['experiment=delay_estimation', 'estimator=timestamp', 'estimator.lag=0.5'],
+     "estimator=timestamp: the experiment's variant(s) ['timestamp', 'supertwisting', "
+     "'gradient', 'bank'] set estimator themselves"),
+    (['experiment=paper_dcmotor_sine', 'controller.p0=2'],
+     "variant(s) ['literal r=2 p0=10', 'stable r=1 p0=1', 'literal, Δb=0'] set controller.p0"),
+])
+def test_fpjax_sim_refuses_what_its_command_line_would_not_reach(overrides, words, no_compiles):
+    """Set on the command line (so not a preset carried for a study's schemes): a disturbance
+    predictor no compared scheme has, and a setting an experiment's variants set themselves
+    (it reached only the other variants' runs, under their labels)."""
+    from fpjax.cli.sim import spec_from_cfg
+    from fpjax.studies import experiment
+
+    cfg = _compose("sim", ["T=20", *overrides])
+    with pytest.raises(FpjaxInputError) as err:
+        experiment.prepare(spec_from_cfg(cfg, overrides, log=lambda *a, **k: None),
+                           log=lambda *a, **k: None)
+    assert words in str(err.value), str(err.value)
+    assert FIX.search(str(err.value))
+    # without the experiment's variants, the same command-line value is the runs' own
+    if overrides[0].startswith("experiment="):
+        cfg = _compose("sim", ["T=20", *overrides, "variants=null"])
+        spec_from_cfg(cfg, [*overrides, "variants=null"], log=lambda *a, **k: None)
 
 
 def _compose(name, overrides):
@@ -207,6 +237,47 @@ def test_library_refuses_a_record_every_that_records_nothing(T, record_every, bl
             run()
         assert words in str(err.value), str(err.value)
         assert FIX.search(str(err.value))
+
+
+def test_the_batch_layer_checks_concrete_values_before_it_runs():
+    """The README's first snippet's path (closed_loop, make_batch, simulator, run_in_chunks)
+    refuses what the families refuse: a delay beyond the loop's buffer (it used to wrap round
+    the ring buffer and return numbers), a negative delay, a horizon without a step, a chunk
+    or device count that is none; fpjax.simulate alike. Under a user's jit nothing is known,
+    nothing is checked."""
+    import jax
+    import numpy as np
+
+    import fpjax
+    from fpjax.batch import run_in_chunks, simulator
+    from fpjax.families.scalar import complete, make_batch
+
+    loop = fpjax.closed_loop("pi", n=1, m=1, dt=0.01, capacity=52)     # delays up to 0.5 s
+    cols = complete({"plant.a": -0.9, "plant.b": 812.7, "plant.h": np.array([0.3, 0.5]),
+                     "controller.h": 0.3, "reference.levels": [700.0]})
+    run = simulator(loop, 0.2, stability=False)
+    assert np.isfinite(run(make_batch(cols))[0].rms_e_tail).all()
+    for key, bad, words in (("plant.h", [0.3, 0.51], "plant.h = 0.51 s is beyond the delay "
+                             "buffer.*capacity >= 53"), ("controller.h", -0.1, "must be >= 0")):
+        P = make_batch({**cols, key: np.asarray(bad)})
+        for call in (lambda: run(P), lambda: run.lower(P),
+                     lambda: run_in_chunks(run, P, chunk=1),
+                     lambda: fpjax.simulate(loop, jax.tree.map(lambda x: x[-1], P), 0.2,
+                                            stability=False)):
+            with pytest.raises(FpjaxInputError, match=words):
+                call()
+    P = make_batch(cols)
+    jax.jit(lambda p: run(p)[0].rms_e_tail)(P)                        # traced: not checked
+    for T in (0.0, -1.0, 0.001, float("nan")):
+        with pytest.raises(FpjaxInputError, match=r"T=.* at least one step \(dt = 0.01 s\)"):
+            simulator(loop, T)
+    for chunk in (0, -1, 2.5):
+        with pytest.raises(ValueError, match=r"chunk=.* must be a whole number >= 1"):
+            run_in_chunks(run, P, chunk=chunk)
+    for dev, words in ((len(jax.devices()) + 1, r"this process has \d+ device"),
+                       (0, "give 1 to"), ("x", "must be a device count")):
+        with pytest.raises(ValueError, match=words):
+            simulator(loop, 0.2, devices=dev)
 
 
 @pytest.mark.parametrize("overrides", [

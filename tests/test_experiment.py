@@ -85,16 +85,18 @@ def test_cli_carries_the_config_files_pole_not_the_command_lines():
     from fpjax.cli.common import carried_presets
 
     fam = families.get("scalar")
-    assert carried_presets(fam, ["controller=pi", "study=classics"]) == ("controller.p0",)
-    assert carried_presets(fam, ["controller=pi", "controller.p0=3"]) == ()
-    assert carried_presets(fam, ["controller=pi", "++controller.p0=3"]) == ()
-    assert carried_presets(fam, ["controller=pi"], swept=["controller.p0"]) == ()
+    dist = "controller.disturbance"  # the disturbance predictor's choice is carried alike
+    assert carried_presets(fam, ["controller=pi", "study=classics"]) == ("controller.p0", dist)
+    assert carried_presets(fam, ["controller=pi", "controller.p0=3"]) == (dist,)
+    assert carried_presets(fam, ["controller=pi", "++controller.p0=3"]) == (dist,)
+    assert carried_presets(fam, ["controller=pi"], swept=["controller.p0"]) == (dist,)
+    assert carried_presets(fam, ["controller=pi", f"{dist}=finite_time"]) == ("controller.p0",)
     # one job of `-m controller=pi,du,proposed controller.p0=1`: the pole is for the whole run
     assert carried_presets(fam, ["controller=pi", "controller.p0=1"],
-                           multirun=True) == ("controller.p0",)
+                           multirun=True) == ("controller.p0", dist)
     assert carried_presets(fam, ["controller=pi", "controller.p0=1"], swept=["controller.p0"],
-                           multirun=True) == ()
-    assert carried_presets(fam, ["controller.p0=1"], multirun=True) == ()
+                           multirun=True) == (dist,)
+    assert carried_presets(fam, ["controller.p0=1"], multirun=True) == (dist,)
 
 
 def test_a_study_file_pole_passes_for_every_controller_of_its_multirun(monkeypatch):
@@ -105,7 +107,7 @@ def test_a_study_file_pole_passes_for_every_controller_of_its_multirun(monkeypat
     monkeypatch.setattr(sweep, "_overrides", lambda: over)
     cfg = _compose("classics", "controller=pi", "T=2", sweeps=True)
     spec, _ = sweep.build_spec(cfg)
-    assert spec.values["controller.p0"] == 1.0 and spec.carried == ("controller.p0",)
+    assert spec.values["controller.p0"] == 1.0 and "controller.p0" in spec.carried
     from fpjax.studies.sweep.plan import plan_sweep
 
     assert plan_sweep(spec, names=sweep.CONFIG_NAMES, log=lambda m: None)["design"].n > 0

@@ -21,7 +21,7 @@ SCRIPT = textwrap.dedent("""
     from fpjax.families import scalar as scenarios
     from fpjax import batch
     assert len(jax.devices()) == 4, jax.devices()
-    dt, cap = 1e-2, 62
+    dt, cap = 1e-2, 66  # model delays up to 1.05 * 0.6 = 0.63 s: (66 - 2) * dt = 0.64 s
     loop = fpjax.closed_loop("proposed", n=1, m=1, dt=dt, capacity=cap, r=1)
     S = 10  # not a multiple of 4: exercises the padding
     vals = scenarios.complete({"plant.a": -1 / 1.1, "plant.b": 894 / 1.1, "plant.da_rel": -0.2,

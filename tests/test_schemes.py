@@ -80,7 +80,9 @@ def test_loop_facts_come_from_the_scheme():
     kw = dict(n=1, m=1, dt=1e-2, capacity=60, r=1)
     assert closed_loop("du", **kw).linear and closed_loop("truncated", **kw).linear
     assert not closed_loop("du", disturbance="finite_time", **kw).linear
-    assert closed_loop("fsa", disturbance="finite_time", **kw).linear
+    assert closed_loop("fsa", **kw).linear
+    with pytest.raises(ValueError, match="fsa has no disturbance predictor"):  # nothing reads it
+        closed_loop("fsa", disturbance="finite_time", **kw)
     assert closed_loop("smith", block=4, **kw).block == 4  # its own lines stay per step
 
 

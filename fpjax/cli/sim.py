@@ -23,8 +23,8 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from fpjax.cli.common import (carried_presets, check_run, fail, plant_kind, scheme_of,
-                              start_job, to_plain)
+from fpjax.cli.common import (carried_presets, check_run, command_line_overrides, fail,
+                              plant_kind, scheme_of, start_job, to_plain)
 from fpjax.cli.paths import config_dir
 from fpjax.validate import FpjaxInputError
 
@@ -86,6 +86,7 @@ def spec_from_cfg(cfg: DictConfig, overrides=None, log=_note):
                            CONFIG_NAMES, log)
     kind.check(cfg, compared)
     values, structure = kind.values(cfg), kind.structure(cfg)
+    check_variant_overrides(cfg, command_line_overrides() if overrides is None else overrides)
     variants = []
     for v in (cfg.get("variants", None) or []):
         rc = _variant_cfg(cfg, v)
@@ -107,6 +108,40 @@ def spec_from_cfg(cfg: DictConfig, overrides=None, log=_note):
         plots=cfg.get("plots", True), name=cfg.get("name", None), notes=cfg.get("notes", None),
         describe={k: str(v) for k, v in describe.items() if v is not None},
         carried=carried_presets(kind.family, overrides))
+
+
+def _variant_keys(v) -> list[str]:
+    """The settings a variant sets: its ``controller`` and ``plant`` entries key by key, its
+    ``estimator`` entry as the whole group (it replaces the group)."""
+    def leaves(prefix, node):
+        if isinstance(node, dict) and node:
+            return [k for key, val in node.items() for k in leaves(f"{prefix}.{key}", val)]
+        return [prefix]
+
+    keys = [k for g in ("controller", "plant") if v.get(g) for k in leaves(g, to_plain(v[g]))]
+    return keys + (["estimator"] if v.get("estimator") is not None else [])
+
+
+def check_variant_overrides(cfg: DictConfig, overrides) -> None:
+    """Refuse a command-line setting that one of the experiment's variants sets itself: the
+    value would reach only the runs of the other variants, while the variant's own runs keep
+    theirs, and no label says so (``experiment=delay_estimation estimator=timestamp`` turned
+    the ``fixed ĥ`` runs into time-stamp ones). Choosing the scheme or the plant
+    (``controller=``, ``plant=``) is not such a setting."""
+    variants = list(cfg.get("variants", None) or [])
+    for o in overrides or []:
+        key = str(o).partition("=")[0].lstrip("+~")
+        if key.startswith("hydra.") or key in ("controller", "plant") or "." not in key \
+                and key != "estimator":
+            continue
+        hit = [str(v.get("label", i)) for i, v in enumerate(variants)
+               if any(k == key or k.startswith(key + ".") or key.startswith(k + ".")
+                      for k in _variant_keys(v))]
+        if hit:
+            raise FpjaxInputError(
+                f"{o}: the experiment's variant(s) {hit} set {key} themselves, so the value "
+                "would reach only the other runs, under their own labels: remove it, or run "
+                "without the experiment's variants (variants=null)")
 
 
 def _compared(entry: str) -> str:

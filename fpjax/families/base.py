@@ -70,6 +70,8 @@ def controller_structure() -> tuple:
 FINITE_TIME_KNOBS = ("controller.ft.L", "controller.ft.eps", "controller.ft.lam")
 # the linear disturbance predictor's pole ([5]; controller.disturbance=sanz)
 P0_KNOB = "controller.p0"
+# the disturbance predictor's choice (structural): read only by schemes that have one
+DISTURBANCE_KNOB = "controller.disturbance"
 
 # the largest delay buffer (in steps) a loop may be built with: 2^24 float64 entries per
 # buffer row already take 128 MiB per scenario
@@ -113,10 +115,11 @@ def unused_message(name: str, value, why: str, where: str = "") -> str:
 
 def refuse_unused(found, values: Mapping, carried=(), where: str = "") -> None:
     """Refuse the first knob that every entry of ``found`` (:meth:`Family.unused` of each run
-    or scheme) lists, unless ``carried``; ``values``: the values of the first."""
+    or scheme) lists, unless ``carried``; ``values``: the values (and structure) of the
+    first."""
     for name in (found[0] if found else {}):
         if name not in carried and all(name in f for f in found):
-            raise FpjaxInputError(unused_message(name, values[name], found[0][name], where))
+            raise FpjaxInputError(unused_message(name, values.get(name), found[0][name], where))
 
 
 def _list(v) -> str:
@@ -145,7 +148,7 @@ class Family:
     # observer pole for the observer-based schemes of a multirun over controllers): a front-end
     # passes them as ``carried`` to :meth:`check_used` unless the user set them (on its command
     # line) or swept them; the library refuses them like any other unused setting
-    preset_knobs: tuple = (P0_KNOB,)
+    preset_knobs: tuple = (P0_KNOB, DISTURBANCE_KNOB)
     # what an experiment of this family runs and writes (fpjax.studies.experiment):
     # "replace": a variant without schemes targets the observer-based schemes and replaces
     # their base run; "extend": it targets every compared scheme, after its base run
@@ -210,6 +213,11 @@ class Family:
         obs = self.disturbance_predictor(scheme, structure)
         name = schemes.get(scheme).name
         dp = [s for s in self.schemes if schemes.get(s).uses_disturbance_predictor]
+        dist = dict(structure or {}).get(DISTURBANCE_KNOB)
+        if (not obs and dist is not None and DISTURBANCE_KNOB in self.table
+                and str(dist) != str(self.table[DISTURBANCE_KNOB].default)):
+            out[DISTURBANCE_KNOB] = (f"controller {name} has no disturbance predictor, so the "
+                                     f"choice of one is never read: choose one of {dp}")
         for knob in (P0_KNOB,) + FINITE_TIME_KNOBS:
             if (knob not in values or knob not in self.table
                     or set_only and is_default(self.table[knob], values[knob])):
@@ -242,8 +250,8 @@ class Family:
         knobs whose value a preset carries for every scheme of a study (a front-end's config
         files: the observer pole of a study run with several controllers, see
         :attr:`preset_knobs`), not refused."""
-        refuse_unused([self.unused(values, structure, sc) for sc in schemes], values,
-                      carried, where)
+        refuse_unused([self.unused(values, structure, sc) for sc in schemes],
+                      {**dict(structure or {}), **dict(values)}, carried, where)
 
     # -- errors --------------------------------------------------------------------------
     @staticmethod

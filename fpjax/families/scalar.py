@@ -201,7 +201,7 @@ class ScalarFamily(Family):
         return closed_loop(scheme, n=1, m=1, dt=s["dt"], capacity=self.capacity(s),
                            r=s["controller.r"], gain_rule=s["controller.gain_rule"],
                            varying_delay=s["plant.delay.varying"], block=int(block),
-                           disturbance=s["controller.disturbance"],
+                           disturbance=self.disturbance_predictor(scheme, s) or "sanz",
                            estimator=s["estimator.name"],
                            estimator_candidates=s["estimator.candidates"])
 

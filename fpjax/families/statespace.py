@@ -537,7 +537,8 @@ class StateSpaceFamily(Family):
         n, m, _, _ = self.dims
         return closed_loop(scheme, n=n, m=m, dt=s["dt"], capacity=self.capacity(s),
                            r=s["controller.r"], gain_rule=s["controller.gain_rule"],
-                           block=int(block), disturbance=s["controller.disturbance"],
+                           block=int(block),
+                           disturbance=self.disturbance_predictor(scheme, s) or "sanz",
                            estimator=s["estimator.name"],
                            estimator_candidates=s["estimator.candidates"])
 

@@ -30,6 +30,7 @@ from fpjax.observer import ObserverParams
 from fpjax.plant import PlantParams, lti_plant
 from fpjax.predictor import ModelParams
 from fpjax.reference import RefParams, RefShifts, phase, reference3, rotate, shifts
+from fpjax.validate import check_params
 
 
 class _SchemeView(Mapping):
@@ -189,6 +190,9 @@ class ClosedLoop(NamedTuple):
     estimator: str = "none"
     track: Callable | None = None  # the output the metrics follow (None: the state x)
     outputs: int = 0  # its size (0: n)
+    # check(params, batched=False): host-side checks of concrete params for this loop (its
+    # delays inside the buffer, ...; fpjax.validate.check_run), raising FpjaxInputError
+    check: Callable | None = None
 
     @property
     def n_out(self) -> int:
@@ -250,6 +254,9 @@ def closed_loop(scheme, *, n: int, m: int, dt: float, capacity: int, r: int = 2,
     if sch.build is None:
         raise ValueError(f"scheme {sch.name} has no LTI loop (it runs on {list(sch.families)})")
     block = int(block) if int(block) > 1 else 0
+    if disturbance != "sanz" and not sch.uses_disturbance_predictor:
+        raise ValueError(f"scheme {sch.name} has no disturbance predictor: "
+                         f"disturbance={disturbance!r} would have no effect (leave it 'sanz')")
     tv = estimator != "none"
     if tv and block:
         raise ValueError("an online delay estimator needs per-step delay lines: use block=0")
@@ -354,9 +361,14 @@ def closed_loop(scheme, *, n: int, m: int, dt: float, capacity: int, r: int = 2,
     # nonlinear (σ from the tangent)
     linear = bool(not tv and sch.affine and not (sch.uses_disturbance_predictor
                                                  and disturbance == "finite_time"))
+    def check(params, batched: bool = False) -> None:
+        check_params(params, dt=dt, capacity=capacity, batched=batched, block=block,
+                     disturbance=disturbance if sch.uses_disturbance_predictor else "sanz", r=r,
+                     names={"h_max": "capacity"})
+
     return ClosedLoop(sch.name, n, m, dt, capacity, r, varying_delay, discretise, init, step,
                       freeze_state, block, start if block else None, linear, homogeneous,
-                      estimator)
+                      estimator, check=check)
 
 
 def homogeneous(p: Params) -> Params:

@@ -73,7 +73,8 @@ _OBS = ("controller.kp", "controller.ki", "controller.lam", "controller.p0")
 _SEED = dict(block_lines=True, estimators=True)
 
 PI = Scheme("pi", predictor_pi("none", preview=False, feedforward="static", compensate=False),
-            "PI on x - x_r(t), no prediction", predicts="x", **_SEED)
+            "PI on x - x_r(t), no prediction", predicts="x",
+            **{**_SEED, "estimators": False})  # no predictor, no preview: ĥ is never read
 FSA = Scheme("fsa", predictor_pi("standard", preview=False, feedforward="static",
                                  compensate=False),
              "PI on the standard (Manitius-Olbrot/Artstein) prediction x_p - x_r(t)",

@@ -283,7 +283,7 @@ def _check_used(runs, carried) -> None:
     from fpjax.families.base import refuse_unused
 
     refuse_unused([r["family"].unused(r["values"], r["structure"], r["scheme"]) for r in runs],
-                  runs[0]["values"] if runs else {}, carried)
+                  {**runs[0]["structure"], **runs[0]["values"]} if runs else {}, carried)
 
 
 def _stability_for(st, structure, values, n, log):
