@@ -169,38 +169,3 @@ def test_report_defaults_are_declared_once():
 
     yaml = OmegaConf.to_container(OmegaConf.load(Path(config_dir()) / "sweep.yaml").report)
     assert yaml == REPORT_DEFAULTS
-
-
-def test_reports_drawn_in_the_background_are_waited_for_and_failures_raised(tmp_path,
-                                                                            monkeypatch):
-    """run_sweep(report_in_background=True) (a multirun's jobs in one process): the report is
-    drawn on a thread while the caller goes on; wait_for_reports returns the paths, or raises
-    the first failure with its sweep directory named, once every report has finished."""
-    import threading
-
-    from fpjax import report, store
-    from fpjax.studies import wait_for_reports
-    from fpjax.studies.sweep import run as sweep_run
-
-    seen, lines = [], []
-
-    def fake(dirs, out, fmt=None):
-        seen.append(threading.current_thread().name)
-        if Path(out).name == "bad":
-            raise KeyError("no such metric")
-        (Path(out) / f"report.{fmt}").write_text("ok")
-        return Path(out) / f"report.{fmt}"
-
-    monkeypatch.setattr(report, "build_report", fake)
-    p = {"report": {"format": "md"}}
-    for name in ("a", "bad", "c"):
-        d = tmp_path / name
-        d.mkdir()
-        sweep_run._report(p, d, store.Store(d), lines.append, background=True)
-    with pytest.raises(KeyError, match="no such metric") as err:
-        wait_for_reports()
-    assert any(str(tmp_path / "bad") in n for n in err.value.__notes__)
-    assert (tmp_path / "c" / "report.md").exists()          # the later ones still finished
-    assert all(n.startswith("fpjax-report") for n in seen) and len(seen) == 3
-    assert lines == [f"fpjax-sweep: report {tmp_path / n / 'report.md'}" for n in ("a", "c")]
-    assert wait_for_reports() == []                           # nothing left pending

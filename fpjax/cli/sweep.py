@@ -35,7 +35,6 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
-from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from fpjax.cli.common import (carried_presets, fail, plant_kind, start_job, to_plain,
@@ -237,20 +236,7 @@ def execute(cfg: DictConfig, out: Path, log=_log, named: bool = False) -> dict:
         return json.loads((twin / "summary.json").read_text())
     return run_sweep(p["spec"], Path(out), part=part, steal=cfg.sweep.get("steal", True),
                      progress=cfg.sweep.get("progress", True), log=log, names=CONFIG_NAMES,
-                     plan=p, files={"config.yaml": _config_text(p["resolved"])},
-                     report_in_background=_jobs_in_this_process())
-
-
-def _jobs_in_this_process() -> bool:
-    """A multirun whose jobs run one after the other in this process (Hydra's basic launcher):
-    a job's report is drawn while the next job traces and compiles (the side-by-side report,
-    at the multirun's end, waits for them)."""
-    try:
-        hc = HydraConfig.get()
-    except ValueError:  # composed without a Hydra run
-        return False
-    return (hc.mode == RunMode.MULTIRUN
-            and str(hc.launcher.get("_target_", "")).endswith(".BasicLauncher"))
+                     plan=p, files={"config.yaml": _config_text(p["resolved"])})
 
 
 def _finished_sibling(out: Path, fingerprint: str) -> Path | None:
@@ -329,13 +315,6 @@ class MultirunReport(Callback):
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         from fpjax.studies.sweep.plan import REPORT_DEFAULTS
-        from fpjax.studies.sweep.run import wait_for_reports
-
-        try:  # the jobs' own reports, drawn while later jobs ran
-            wait_for_reports()
-        except Exception as err:  # noqa: BLE001 - a report that failed: said, exit status 2
-            fail(RuntimeError(" ".join([f"{type(err).__name__}: {err}",
-                                        *getattr(err, "__notes__", ())])))
 
         rep = {**REPORT_DEFAULTS, **(config.get("report", None) or {})}
         if not rep["enabled"]:

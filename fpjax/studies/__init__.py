@@ -25,7 +25,6 @@ from __future__ import annotations
 from fpjax.lazy import exports
 
 _EXPORTS = {"SweepSpec": "sweep", "plan_sweep": "sweep", "run_sweep": "sweep", "load": "sweep",
-            "wait_for_reports": "sweep",
             "MAX_SCENARIOS": "sweep", "ExperimentSpec": "experiment",
             "run_experiment": "experiment"}
 __all__ = sorted(_EXPORTS)

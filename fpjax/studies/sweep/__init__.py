@@ -23,7 +23,7 @@ _EXPORTS = {
     "SweepSpec": "plan", "plan_sweep": "plan", "check_settings": "plan", "parse_part": "plan",
     "MAX_SCENARIOS": "plan", "REPORT_DEFAULTS": "plan", "METRICS": "plan", "NAMES": "plan",
     "auto_chunk": "plan", "varying_delay_knobs": "plan",
-    "run_sweep": "run", "wait_for_reports": "run", "batch_fn": "run",
+    "run_sweep": "run", "batch_fn": "run",
     "load": "tables", "read_table": "tables", "write_table": "tables", "summarize": "tables",
     "metric_table": "tables", "resolve_metric": "tables", "worst_indices": "tables",
     "subsample_indices": "tables",

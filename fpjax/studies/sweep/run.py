@@ -2,7 +2,6 @@
 tables, record a subsample of trajectories and write its report."""
 from __future__ import annotations
 
-import contextlib
 import json
 import time
 from pathlib import Path
@@ -21,8 +20,7 @@ from fpjax.studies.sweep.plan import NAMES, SweepSpec, _flag, _log, _manifest, p
 
 def run_sweep(spec: SweepSpec, out_dir, *, part=None, steal: bool = True, progress: bool = True,
               log: Callable[[str], None] | None = _log, names: Mapping | None = None,
-              plan: dict | None = None, files: Mapping[str, str] | None = None,
-              report_in_background: bool = False) -> dict:
+              plan: dict | None = None, files: Mapping[str, str] | None = None) -> dict:
     """Run (or resume) the study ``spec`` into ``out_dir``; returns its summary (the contents of
     ``summary.json``). ``part = (i, n)`` (or ``"i/n"``): compute part i's chunks (chunks
     ``c mod n == i``), then, with ``steal``, any chunk still missing; the call that finds every
@@ -31,11 +29,7 @@ def run_sweep(spec: SweepSpec, out_dir, *, part=None, steal: bool = True, progre
     nothing; a damaged results file is rebuilt from the chunks; a directory holding another
     study (another fingerprint) is refused. ``plan``: a :func:`plan_sweep` result to reuse;
     ``files``: ``{name: text}`` written into the directory once it is this study's (a front-end's
-    description of the run, e.g. the CLI's ``config.yaml``; nothing here reads them).
-    ``report_in_background``: the assembled study's report (figures and ``report.md``) is drawn
-    on a background thread, one report at a time, so that the caller's next study traces and
-    compiles meanwhile; :func:`wait_for_reports` waits for them (and raises what one raised).
-    The results, ``summary.json`` and the returned summary are written before this returns."""
+    description of the run, e.g. the CLI's ``config.yaml``; nothing here reads them)."""
     log = log or (lambda m: None)
     n = {**NAMES, **(names or {})}
     part = parse_part(part, n["part"])
@@ -58,60 +52,18 @@ def run_sweep(spec: SweepSpec, out_dir, *, part=None, steal: bool = True, progre
         for fname, text in (files or {}).items():
             if store.created or not (out / fname).exists():
                 st.atomic_write_text(out / fname, text)
-        return _run_and_assemble(p, out, store, part, steal, progress, log,
-                                 report_in_background)
+        return _run_and_assemble(p, out, store, part, steal, progress, log)
 
 
 def _report_if_missing(p, out: Path, store, log) -> None:
     rep = p["report"]
-    if rep["enabled"] and not (out / f"report.{rep['format']}").exists():
-        _report(p, out, store, log)
-
-
-# reports drawn on a background thread (run_sweep's report_in_background), one at a time
-# (matplotlib's pyplot state is the process's): their sweep directories and futures
-_REPORTS: dict = {"pool": None, "pending": []}
-
-
-def _report(p, out: Path, store, log, background: bool = False, locked: bool = False) -> None:
-    """The study's report, under the directory's manifest lock (one writer of its files;
-    ``locked``: the caller holds it)."""
-    fmt = str(p["report"]["format"])
-
-    def build() -> Path:
+    fmt = str(rep["format"])
+    if rep["enabled"] and not (out / f"report.{fmt}").exists():
         from fpjax import report
 
-        with contextlib.nullcontext() if locked else store.manifest_lock():
+        with store.manifest_lock():
             path = report.build_report([out], out, fmt=fmt)
         log(f"fpjax-sweep: report {path}")
-        return path
-
-    if not background:
-        build()
-        return
-    if _REPORTS["pool"] is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _REPORTS["pool"] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fpjax-report")
-    _REPORTS["pending"].append((out, _REPORTS["pool"].submit(build)))
-
-
-def wait_for_reports() -> list[Path]:
-    """Wait until every report that :func:`run_sweep` drew in the background
-    (``report_in_background=True``) is written; returns their paths. A report that failed is
-    raised (its sweep directory in the error's notes) once all have finished."""
-    pending, _REPORTS["pending"] = _REPORTS["pending"], []
-    paths, failed = [], None
-    for out, future in pending:
-        try:
-            paths.append(future.result())
-        except Exception as err:  # noqa: BLE001 - the others still finish; the first is raised
-            if failed is None:
-                err.add_note(f"(while drawing the report of the sweep in {out})")
-                failed = err
-    if failed is not None:
-        raise failed
-    return paths
 
 
 def batch_fn(family, system, T, dtype, record_every=0, n_dev=1, stability=False):
@@ -135,8 +87,7 @@ def batch_fn(family, system, T, dtype, record_every=0, n_dev=1, stability=False)
     return Batched(many, n_dev, min_rows=2)
 
 
-def _run_and_assemble(p, out: Path, store, part, steal, progress, log,
-                      report_in_background=False) -> dict:
+def _run_and_assemble(p, out: Path, store, part, steal, progress, log) -> dict:
     dsg, cols, fam = p["design"], p["columns"], p["family"]
     manifest = st.read_manifest(out)
     chunk = int(manifest["chunk"])
@@ -192,10 +143,11 @@ def _run_and_assemble(p, out: Path, store, part, steal, progress, log,
         summary = _assemble(p, out, raw, timing, wall, run_s, log,
                             ahead.get("trajectories"))
         manifest = store.seal(manifest)
-        if p["report"]["enabled"] and not report_in_background:
-            _report(p, out, store, log, locked=True)
-    if p["report"]["enabled"] and report_in_background:  # after the lock is let go
-        _report(p, out, store, log, background=True)
+        if p["report"]["enabled"]:
+            from fpjax import report
+
+            path = report.build_report([out], out, fmt=str(p["report"]["format"]))
+            log(f"fpjax-sweep: report {path}")
     fr = summary["failure_rate"]
     split = f"; assembled from the chunks of all {part[1]} parts" if part[1] > 1 else ""
     log(f"fpjax-sweep: {p['scheme']}: {dsg.n} scenarios, failure rate {fr:.3g}, "
