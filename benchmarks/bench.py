@@ -146,6 +146,24 @@ def numpy_loop(scheme, T, **kw):
     return simulate_fast_chunked(scheme, T, DT, chunk=NP_CHUNK, **kw)
 
 
+def _marginal(work: float, long_s: float, short_s: float) -> float:
+    """The rate of the steps alone from a long and a short run of the same work: NaN where
+    the short run was not clearly faster (the difference within 5 % of the long run: timing
+    noise, not the steps' cost), never a rate from a near-zero difference."""
+    d = long_s - short_s
+    return work / d if d > 0.05 * long_s else float("nan")
+
+
+def _res(v: float, spec: str) -> str:
+    """``v`` formatted, or "not resolved" (NaN: see :func:`_marginal`)."""
+    return format(v, spec) if np.isfinite(v) else "not resolved"
+
+
+def _median_resolved(values) -> float:
+    """The median of the rounds that resolved (NaN where none did)."""
+    v = [x for x in values if np.isfinite(x)]
+    return float(np.median(v)) if v else float("nan")
+
 def time_numpy(scheme, S, steps, fn=numpy_loop):
     """(seconds of the steps, metrics) of a NumPy loop (``fn``; the oracle: simulate_numpy
     with the same signature)."""
@@ -586,9 +604,9 @@ def main(quick=False):
             el_j5 = time_chunked(f, 100_000, chunk)
             rd = dict(numpy_rate=1e4 * 400 / el_np, jax_rate_1e4=1e4 * steps_c / el_j4,
                       roofline_rate=1e4 * steps_c / el_rf, jax_rate_1e5=1e5 * steps_c / el_j5,
-                      numpy_marginal=1e4 * 200 / max(el_np - el_np2, 1e-9),
-                      jax_marginal=1e4 * (steps_c - half) / max(el_j4 - el_j4h, 1e-9),
-                      roofline_marginal=1e4 * (steps_c - half) / max(el_rf - el_rfh, 1e-9),
+                      numpy_marginal=_marginal(1e4 * 200, el_np, el_np2),
+                      jax_marginal=_marginal(1e4 * (steps_c - half), el_j4, el_j4h),
+                      roofline_marginal=_marginal(1e4 * (steps_c - half), el_rf, el_rfh),
                       jax_fixed_s=max(el_j4 - 2 * (el_j4 - el_j4h), 0.0),
                       loadavg=os.getloadavg()[0])
             rd["x_numpy"] = rd["jax_rate_1e4"] / rd["numpy_rate"]
@@ -598,12 +616,14 @@ def main(quick=False):
             rd["frac_roofline_marginal"] = rd["jax_marginal"] / rd["roofline_marginal"]
             rounds.append(rd)
             print(f"[bench]   round: x{rd['x_numpy']:.1f} numpy, {rd['frac_roofline']:.0%} roof,"
-                  f" 1e5 keeps {rd['keep_1e5']:.0%}; steps alone: x{rd['x_numpy_marginal']:.1f}"
-                  f" numpy, {rd['frac_roofline_marginal']:.0%} roof (load {rd['loadavg']:.1f})",
+                  f" 1e5 keeps {rd['keep_1e5']:.0%}; steps alone: "
+                  f"x{_res(rd['x_numpy_marginal'], '.1f')} numpy, "
+                  f"{_res(100 * rd['frac_roofline_marginal'], '.0f')}% roof "
+                  f"(load {rd['loadavg']:.1f})",
                   flush=True)
         res["targets_interleaved"] = dict(
             rounds=rounds, half_steps=half,
-            **{k: float(np.median([r[k] for r in rounds]))
+            **{k: _median_resolved([r[k] for r in rounds])
                for k in ("x_numpy", "frac_roofline", "keep_1e5", "numpy_rate", "jax_rate_1e4",
                          "roofline_rate", "jax_rate_1e5", "numpy_marginal", "jax_marginal",
                          "roofline_marginal", "jax_fixed_s", "x_numpy_marginal",
@@ -801,14 +821,16 @@ def render(res):
                 f"{ti['half_steps']} steps, NumPy over 400 and 200, in the same rounds; the "
                 "difference cancels every call's fixed cost: fpjax's discretisation, buffer "
                 "fills and transfers, which the NumPy rate above already leaves out): "
-                f"**{ti['x_numpy_marginal']:.1f} × NumPy**, **"
-                f"{100 * ti['frac_roofline_marginal']:.0f} % of the roofline** (fpjax "
-                f"{ti['jax_marginal']:.3g}/s, NumPy {ti['numpy_marginal']:.3g}/s, roofline "
-                f"{ti['roofline_marginal']:.3g}/s; fpjax's fixed cost "
+                f"**{_res(ti['x_numpy_marginal'], '.1f')} × NumPy**, **"
+                f"{_res(100 * ti['frac_roofline_marginal'], '.0f')} % of the roofline** (fpjax "
+                f"{_res(ti['jax_marginal'], '.3g')}/s, NumPy {_res(ti['numpy_marginal'], '.3g')}"
+                f"/s, roofline {_res(ti['roofline_marginal'], '.3g')}/s; fpjax's fixed cost "
                 f"{ti['jax_fixed_s']:.2f} s of the 10^4 run; per round: " + "; ".join(
-                    f"×{r['x_numpy_marginal']:.1f}, {100 * r['frac_roofline_marginal']:.0f} %"
+                    f"×{_res(r['x_numpy_marginal'], '.1f')}, "
+                    f"{_res(100 * r['frac_roofline_marginal'], '.0f')} %"
                     for r in ti["rounds"]) + "). Differences of two timings are noisier than "
-                "either: read the per-round values.")
+                "either: read the per-round values (not resolved: the shorter run was not "
+                "clearly faster; medians over the rounds that resolved).")
     bc = res.get("both_cores")
     if bc and "two_device_rate" in bc:
         t.append(f"- on both cores, as `fpjax-sweep` runs it (two host devices, "

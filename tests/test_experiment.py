@@ -218,6 +218,15 @@ def test_variants_are_planned_as_the_family_says():
     notes = []
     one = plan_runs(dict(family="uav", schemes="lechappe"), log=notes.append)
     assert [r["scheme"] for r in one] == ["proposed"] and "runs 'proposed'" in notes[0]
+    # a variant that reaches none of the compared schemes is said, not dropped in silence
+    notes = []
+    for schemes, v in ((["lechappe"], var[0]), (["proposed"], {**var[0], "schemes": ["du"]})):
+        runs = plan_runs(dict(family="scalar", schemes=schemes, values=DCMOTOR, variants=[v]),
+                         log=notes.append)
+        assert [r["label"] for r in runs] == schemes
+    assert len(notes) == 2 and all("variant 'slow' runs none of the compared schemes" in m
+                                   and "not run" in m for m in notes)
+    assert "['du', 'proposed']" in notes[0] and "['du']" in notes[1]
 
 
 def test_fpjax_sim_and_fpjax_tune_refuse_a_pole_set_on_their_command_line(monkeypatch):

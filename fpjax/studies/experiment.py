@@ -197,6 +197,14 @@ def plan_runs(spec, names: Mapping | None = None, log=_note) -> list[dict]:
             runs += [run(scheme, i) for i in mine]
         else:
             runs += [run(scheme, i) for i in mine] or [run(scheme, None)]
+    ran = {r["variant"] for r in runs}
+    for i, v in enumerate(variants):  # said once, never dropped in silence
+        if i not in ran:
+            aims = [str(s) for s in (v.get("schemes", None) or targets)]
+            log(f"variant {v['label']!r} runs none of the compared schemes {list(compared)} "
+                f"(it runs {aims or 'the schemes with a disturbance predictor, none of them here'}"
+                "): not run (compare one of those, or add a compared scheme to its "
+                "schemes)")
     return runs
 
 
