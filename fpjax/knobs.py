@@ -93,6 +93,8 @@ class Knob:
             eg = str(eg).lower()
         elif isinstance(eg, (list, tuple, np.ndarray)):
             eg = "[" + ",".join(f"{float(v):g}" for v in np.ravel(eg)) + "]"
+        elif isinstance(eg, float):
+            eg = f"{eg:.4g}"
         return f"e.g. {self.name}={eg}"
 
     def error(self, value, what: str, where: str = "", *, typed: bool = False

@@ -30,6 +30,25 @@ STABILITY_OPTIONS = (True, False, "auto", "full", "trajectory", "spectrum")
 # loops with an online delay estimator (closed_loop(..., estimator=...)) add these
 ESTIMATOR_METRIC_NAMES = ("rms_hhat_tail", "t_settle_h", "unexcited_tail")
 HHAT_TOL = 0.02  # |ĥ - h| <= 2 % of h counts as settled
+# what each metric is, as tables label it (name, unit; "" where the unit is the tracked
+# output's, which the family's config knows, or there is none)
+METRIC_LABELS = {
+    "rms_e_tail": ("RMS of e = x - x_r(t) over the tail", ""),
+    "rms_e1_tail": ("RMS of e1 = x - x_r(t - h) over the tail", ""),
+    "max_abs_e_tail": ("max |e| over the tail", ""),
+    "iae": ("integral of |e| dt", ""), "ise": ("integral of e² dt", ""),
+    "diverged": ("crossed the divergence bound before T", ""),
+    "t_diverge": ("time of divergence", "s"),
+    "growth_rate": ("growth rate σ of the free response", "1/s"),
+    "growth_freq": ("frequency ω of the free response", "rad/s"),
+    "growth_tol": ("tolerance of σ", "1/s"),
+    "verdict": ("stability verdict (0 stable, 1 marginal, 2 unstable, 3 undetermined)", ""),
+    "growth_note": ("note on the growth-rate fit", ""),
+    "effort": ("integral of u² dt (per input)", ""),
+    "rms_hhat_tail": ("RMS of ĥ - h over the tail", "s"),
+    "t_settle_h": ("time until |ĥ - h| stays within 2 % of h", "s"),
+    "unexcited_tail": ("share of the tail without excitation", ""),
+}
 
 
 class Acc(NamedTuple):

@@ -367,9 +367,11 @@ class Store:
     """One sweep directory, opened by one process (a context manager: closing it drops this
     process's locks). See the module docstring for the protocol."""
 
-    def __init__(self, out: Path, log: Callable[[str], None] | None = None):
+    def __init__(self, out: Path, log: Callable[[str], None] | None = None,
+                 where: str = ""):
         self.out = Path(out)
         self.log = log or (lambda msg: None)
+        self.where = where  # how a front-end chooses the directory, for messages
         self._writers = None
         self._claims = None
         self.created = False
@@ -430,15 +432,15 @@ class Store:
                 if self._has_results():
                     raise FpjaxInputError(
                         f"{self.out} already holds a different sweep (fingerprint {old_fp} vs "
-                        f"{new_fp}): use another output directory (hydra.run.dir=...) or "
+                        f"{new_fp}): use another output directory{self.where} or "
                         "delete that one")
                 if not self._nobody_writing():
                     who = old.get("owner", {})
                     raise FpjaxInputError(
                         f"{self.out} is being written by a different sweep right now "
                         f"(fingerprint {old_fp}, started by pid {who.get('pid')} on "
-                        f"{who.get('host')}): use another output directory "
-                        "(hydra.run.dir=...) or wait for it to finish")
+                        f"{who.get('host')}): use another output directory{self.where} "
+                        "or wait for it to finish")
                 self.log(f"fpjax-sweep: {self.out}: replacing the manifest of a sweep that "
                          f"stopped before its first chunk (fingerprint {old_fp})")
                 old = None

@@ -138,6 +138,7 @@ def test_cli_entry_point_runs_and_reports_errors(tmp_path):
     assert proc.returncode == 2
     assert "plant.h = 5 s is beyond the delay buffer" in proc.stderr
     assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "bad").exists()  # bad input leaves no run directory behind
 
 
 def test_an_added_group_that_is_not_on_the_search_path_is_refused():

@@ -229,6 +229,8 @@ def test_library_messages_name_the_spec_fields():
                         ({"optimizer": {"lr": 1}}, r"optimizer: unknown setting\(s\) \['lr'\]"),
                         ({"params": {}}, r"nothing to tune.*params\.controller\.kp"),
                         ({"ranges": {"plant.h": (0.5, 3.0)}}, r"^ranges\.plant\.h reaches"),
+                        ({"ranges": {"sim.tail_fraction": (0.0, 1.0)}},
+                         r"^sim\.tail_fraction=0 \(in ranges\.sim\.tail_fraction\) must be > 0"),
                         ({"params": {"controller.kp": {"init": -1.0}}},
                          r"^params\.controller\.kp: transform log .* init must be > 0")):
         with pytest.raises(FpjaxInputError, match=match):

@@ -109,6 +109,14 @@ def test_a_structural_setting_as_an_axis_names_the_multirun():
         build_spec(_cfg("+sweep.axes.controller.r=[values,0,1]"))
 
 
+def test_a_structural_setting_as_an_axis_from_python_names_the_structure():
+    with pytest.raises(FpjaxInputError, match=r"sweep axis 'controller.r' is a structural "
+                                              r"setting.*SweepSpec\(structure="):
+        plan_sweep(SweepSpec(family="scalar", scheme="proposed", values=VALUES, T=2.0,
+                             structure={"dt": 0.01, "h_max": 1.5},
+                             axes={"controller.r": ["values", 1, 2]}), log=None)
+
+
 def test_load_as_dataframe_and_dataset(cli_study):
     out, summary, _ = cli_study
     pd = pytest.importorskip("pandas")
@@ -126,11 +134,19 @@ def test_load_as_dataframe_and_dataset(cli_study):
     assert float(ds["rms_e_tail"].sel({"plant.h": 0.8, "plant.db_rel": 0.1})) == \
         float(df["rms_e_tail"][4])
     assert ds["plant.h"].attrs["units"] == "s"
+    assert ds["growth_rate"].attrs == {"long_name": "growth rate σ of the free response",
+                                       "units": "1/s"}
+    assert ds["rms_e_tail"].attrs["long_name"].startswith("RMS of e = x - x_r(t)")
 
 
 def test_load_refuses_an_unfinished_study(tmp_path):
     with pytest.raises(FpjaxInputError, match="holds no sweep"):
         load(tmp_path)
+    with pytest.raises(FpjaxInputError, match="no such directory"):
+        load(tmp_path / "nope")
+    (tmp_path / "results.csv").write_text("scenario\n0\n")
+    with pytest.raises(FpjaxInputError, match="a file, not a study's directory"):
+        load(tmp_path / "results.csv")
     with pytest.raises(FpjaxInputError, match="as_="):
         load(tmp_path, as_="excel")
 

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import math
 import re
+import shutil
 import sys
+from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
@@ -423,6 +425,28 @@ def check_added_groups(cfg: DictConfig, overrides) -> None:
         raise FpjaxInputError(
             f"{key}={val}: no config group {name!r} with an option {val!r} is on the config "
             f"search path, so it would be ignored.{hint}")
+
+
+def remove_if_empty(out: Path, logs=()) -> None:
+    """Bad input writes nothing: remove the directory Hydra created for this job when it holds
+    nothing but ``logs`` (the job's own log file and Hydra's record of its config, which only
+    say what the command line said), and its parents left empty, up to the working
+    directory."""
+    try:
+        stop = Path.cwd().resolve()
+        d = Path(out).resolve()
+        if d.is_dir() and d != stop and all(q.name in logs for q in d.iterdir()):
+            for q in d.iterdir():
+                shutil.rmtree(q) if q.is_dir() else q.unlink()
+        while d != stop and d.is_dir() and not any(d.iterdir()):
+            d.rmdir()
+            d = d.parent
+        # a multirun's top directory that holds only Hydra's multirun.yaml
+        if d.is_dir() and d != stop and [q.name for q in d.iterdir()] == ["multirun.yaml"]:
+            (d / "multirun.yaml").unlink()
+            d.rmdir()
+    except OSError:
+        pass
 
 
 def fail(err: Exception) -> None:

@@ -24,7 +24,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from fpjax.cli.common import (carried_presets, check_run, command_line_overrides, fail,
-                              plant_kind, scheme_of, start_job, to_plain)
+                              plant_kind, remove_if_empty, scheme_of, start_job, to_plain)
 from fpjax.cli.paths import config_dir
 from fpjax.validate import FpjaxInputError
 
@@ -207,6 +207,7 @@ def main(cfg: DictConfig) -> float:
     try:
         entries = execute(cfg, outdir)
     except FpjaxInputError as err:
+        remove_if_empty(outdir, logs=("sim.log", ".hydra"))
         fail(err)
     print(f"results in {outdir}", file=sys.stderr)
     first = entries[0]["metrics"]["rms_e_tail"] if entries else None

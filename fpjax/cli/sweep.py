@@ -37,7 +37,8 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from fpjax.cli.common import (carried_presets, fail, plant_kind, start_job, to_plain,
+from fpjax.cli.common import (carried_presets, fail, plant_kind, remove_if_empty, start_job,
+                              to_plain,
                               varying_delay)
 from fpjax.cli.paths import config_dir, sweeps_dir
 from fpjax.validate import FpjaxInputError
@@ -102,7 +103,7 @@ def _log(msg: str) -> None:
 
 
 # The study API's setting names as config keys (its messages name them this way).
-CONFIG_NAMES = {"axes": "sweep.axes", "samples": "sweep.samples", "seed": "sweep.seed",
+CONFIG_NAMES = {"out_dir": "hydra.run.dir", "axes": "sweep.axes", "samples": "sweep.samples", "seed": "sweep.seed",
                 "chunk": "sweep.chunk", "chunk_mb": "sweep.chunk_mb", "devices": "sweep.devices",
                 "stability": "sweep.stability", "block": "sim.block", "dtype": "dtype", "T": "T",
                 "part": "sweep.part", "steal": "sweep.steal", "progress": "sweep.progress",
@@ -268,22 +269,6 @@ def _outdir(cfg) -> Path:
         return Path("outputs/sweep") / str(cfg.sweep.name)
 
 
-def _remove_if_empty(out: Path) -> None:
-    """Bad input writes nothing: remove the (empty) directory Hydra created for this job."""
-    try:
-        stop = Path.cwd().resolve()
-        d = out.resolve()
-        while d != stop and d.is_dir() and not any(d.iterdir()):
-            d.rmdir()
-            d = d.parent
-        # a multirun's top directory that holds only Hydra's multirun.yaml
-        if d.is_dir() and d != stop and [q.name for q in d.iterdir()] == ["multirun.yaml"]:
-            (d / "multirun.yaml").unlink()
-            d.rmdir()
-    except OSError:
-        pass
-
-
 @hydra.main(version_base=None, config_path=config_dir(), config_name="sweep")
 def _hydra_main(cfg: DictConfig) -> float:
     start_job(cfg)
@@ -291,7 +276,7 @@ def _hydra_main(cfg: DictConfig) -> float:
     try:
         summary = execute(cfg, out, named=out.name == dirname(_overrides()))
     except FpjaxInputError as err:
-        _remove_if_empty(out)
+        remove_if_empty(out)
         fail(err)
     return float(summary["failure_rate"])
 

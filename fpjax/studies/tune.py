@@ -454,6 +454,8 @@ def _ranges(spec, family, structure, n) -> dict:
         if not ok or not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
             raise FpjaxInputError(f"{where} must be [low, high] with finite low <= high, got "
                                   f"{v!r}")
+        if k in family.table:  # both ends inside the knob's own range
+            family.table[k].check_array(np.array([lo, hi]), f" (in {where})")
         out[k] = (lo, hi)
     return out
 

@@ -166,16 +166,23 @@ def axis_names_known(knobs: Sequence[str], vector_lengths: Mapping[str, int]) ->
 
 
 def parse_axes(tree: Mapping | None, knobs: Sequence[str],
-               vector_lengths: Mapping[str, int] | None = None) -> list[Axis]:
+               vector_lengths: Mapping[str, int] | None = None,
+               structural: Sequence[str] = ()) -> list[Axis]:
     """Axes of a nested ``{knob path: spec}`` mapping, e.g.
     ``{"plant": {"h": {"linspace": [0.2, 2, 10]}}, "controller": {"h_ratio": {...}}}``
     (a flat ``{"plant.h": spec}`` works too). Unknown names are an error listing close
     matches; ``vector_lengths`` gives the length of each vector knob of the base scenario, for
-    element axes like ``reference.levels.1``."""
+    element axes like ``reference.levels.1``; ``structural``: the settings that shape the
+    compiled loop (named as such, not as unknown)."""
     vector_lengths = dict(vector_lengths or {})
     known = axis_names_known(knobs, vector_lengths)
     axes = []
     for name, spec in flatten_specs(tree or {}):
+        if name in structural:
+            raise FpjaxInputError(
+                f"sweep axis {name!r} is a structural setting (it shapes the compiled loop, so "
+                f"each value is a study of its own), not an axis: give it in the structure "
+                f"(SweepSpec(structure={{{name!r}: ...}})) and run one study per value")
         if name not in known:
             near = difflib.get_close_matches(name, known, n=3, cutoff=0.5)
             hint = f" Did you mean {' or '.join(near)}?" if near else ""

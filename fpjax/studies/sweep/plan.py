@@ -68,6 +68,7 @@ METRICS = ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae", "ise", "t_diver
 NAMES = {f: f for f in ("axes", "samples", "seed", "chunk", "chunk_mb", "devices", "stability",
                         "block", "dtype", "T", "part", "steal", "progress", "family", "scheme")}
 NAMES.update({f"report.{k}": f"report.{k}" for k in REPORT_DEFAULTS})
+NAMES["out_dir"] = "out_dir"  # run_sweep's directory argument
 
 
 @dataclasses.dataclass
@@ -293,7 +294,7 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
     fam.check_values(base, structure)
     vec = {k: int(np.size(v)) for k, v in base.items()
            if np.ndim(v) == 1 or isinstance(v, (list, tuple))}
-    axes = sw.parse_axes(tree, fam.table.numeric, vec)
+    axes = sw.parse_axes(tree, fam.table.numeric, vec, structural=fam.table.structural)
     total = _n_scenarios(axes, st["samples"])
     if total > MAX_SCENARIOS:
         raise FpjaxInputError(

@@ -40,7 +40,7 @@ def run_sweep(spec: SweepSpec, out_dir, *, part=None, steal: bool = True, progre
     out = Path(out_dir)
     first_chunk = min(p["chunk"], dsg.n)
     first_chunk += -first_chunk % p["devices"]  # same share per device (a resume keeps its own)
-    with st.Store(out, log=log) as store:
+    with st.Store(out, log=log, where=f" ({n['out_dir']}=...)") as store:
         manifest = store.open(_manifest(p, first_chunk))  # refuses another sweep
         done, why = st.verify_results(out, manifest)
         if done:

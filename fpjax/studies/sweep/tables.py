@@ -11,7 +11,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from fpjax.simulate import METRIC_NAMES
+from fpjax.simulate import METRIC_LABELS, METRIC_NAMES
 from fpjax.store import atomic_savez, atomic_write_text
 
 
@@ -157,6 +157,12 @@ def load(out, as_: str = "pandas"):
     out = Path(out)
     if as_ not in ("pandas", "xarray", "dict"):
         raise FpjaxInputError(f"as_={as_!r}: choose pandas, xarray or dict")
+    if not out.exists():
+        raise FpjaxInputError(f"load({str(out)!r}): no such directory: give a finished "
+                              "study's directory (the one holding manifest.json)")
+    if not out.is_dir():
+        raise FpjaxInputError(f"load({str(out)!r}): a file, not a study's directory: give the "
+                              f"directory that holds it ({str(out.parent)!r})")
     state, why = status(out)
     if state != "complete":
         raise FpjaxInputError(f"load({str(out)!r}): {why}")
@@ -203,7 +209,12 @@ def load(out, as_: str = "pandas"):
         data[k] = (dims, v.reshape(full))
     ds = xr.Dataset(data, coords=coords, attrs=meta)
     for k in list(ds.variables):
+        base = k.split(".")[0]  # a metric per output: rms_e_tail.x
         if k in labels:
             name, unit = _label_unit(labels[k])
             ds[k].attrs.update(long_name=name, units=unit)
+        elif base in METRIC_LABELS:
+            name, unit = METRIC_LABELS[base]
+            ds[k].attrs.update(long_name=name + (f" ({k[len(base) + 1:]})" if k != base else ""),
+                               units=unit)
     return ds
