@@ -287,10 +287,11 @@ def estimator_params(dtype=jnp.float64, **values) -> EstimatorParams:
     return EstimatorParams(**{k: jnp.asarray(vals[k], dtype) for k in EstimatorParams._fields})
 
 
-def settling_times(t, h, h_hat, times, tol: float = 0.02):
+def settling_times(t, h, h_hat, times, tol: float = 0.02, hold: float = 0.1):
     """Settling time of ĥ after each switching time (NumPy, from a recorded trajectory): the
     time from ``times[i]`` until ĥ stays within ``tol · h`` of h before the next switch (or
-    the end); NaN where it never settles in that window."""
+    the end); NaN where it never settles in that window, or settles only for its last
+    ``hold`` share (a sample or a few in tolerance at the window's end are no settling)."""
     import numpy as np
 
     t, h, h_hat = (np.asarray(a, float) for a in (t, h, h_hat))
@@ -301,14 +302,18 @@ def settling_times(t, h, h_hat, times, tol: float = 0.02):
         if not win.any():
             out.append(float("nan"))
             continue
+        tw = t[win]
+        step = float(tw[1] - tw[0]) if tw.size > 1 else 0.0
+        end = tw[-1] + step  # the window's end (the next switch, or the run's)
         bad = np.abs(h_hat[win] - h[win]) > tol * np.abs(h[win])
         if not bad.any():
             out.append(0.0)
-        elif bad[-1]:
+            continue
+        last = np.nonzero(bad)[0][-1]
+        if last + 1 >= tw.size or end - tw[last + 1] < hold * (end - edges[i]):
             out.append(float("nan"))
         else:
-            last = np.nonzero(bad)[0][-1]
-            out.append(float(t[win][last + 1] - edges[i]))
+            out.append(float(tw[last + 1] - edges[i]))
     return out
 
 

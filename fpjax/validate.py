@@ -336,9 +336,14 @@ def check_estimator(ep, h_model, *, dt: float, capacity: int, h_max_key: str = "
         raise FpjaxInputError(f"estimator.lag = {np.max(get('lag')):g} s{where} is beyond the "
                               f"buffer ({h_cap:g} s): lower it or raise {h_max_key}")
     hm = np.asarray(h_model, float)
-    if np.any((hm < lo - 1e-12) | (hm > hi + 1e-12)):
-        raise FpjaxInputError(f"{h_model_key} (the estimator's initial value) must lie in "
-                              f"[estimator.h_min, estimator.h_max]{where}")
+    bad = (hm < lo - 1e-12) | (hm > hi + 1e-12)
+    if np.any(bad):
+        i = int(np.argmax(bad.ravel()))  # the first scenario out of its bounds
+        pick = lambda a: float(np.broadcast_to(a, bad.shape).ravel()[i])  # noqa: E731
+        raise FpjaxInputError(
+            f"{h_model_key} = {pick(hm):g} s (the estimator's initial value) must lie in "
+            f"[estimator.h_min, estimator.h_max] = [{pick(lo):g}, {pick(hi):g}]{where}: "
+            f"lower estimator.h_min or change {h_model_key}")
 
 
 def check_params(params, *, dt: float, capacity: int, names: dict | None = None,

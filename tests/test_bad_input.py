@@ -133,6 +133,7 @@ SIM = [
     (['plant=uav', 'controller=proposed', '+plant.hh=1'], 'plant.hh is not a setting of plant family uav'),
     (['controller=proposed', 'controller.disturbance=finite_time', 'estimator=gradient'], 'controller.disturbance=finite_time with an online delay estimator'),
     (['controller=pi', 'estimator=timestamp', 'plant.delay.varying=true'], 'controller pi takes no online delay estimate'),
+    (['controller=proposed', 'estimator=timestamp', 'estimator.h_min=1.2'], "controller.h = 1 s (the estimator's initial value) must lie in [estimator.h_min, estimator.h_max] = [1.2, 2]"),
 ]
 
 

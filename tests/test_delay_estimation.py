@@ -336,3 +336,18 @@ def test_disturbance_predictor_and_preview_follow_the_estimate():
     flat = run(_motor(**kw, reference=fpjax.sine_reference(offset=700.0, amp=0.0)))
     # measured: 1.6e-9 with the ramp, 9e-11 at a constant delay (ξ = z + c x cancels ~5e4)
     np.testing.assert_allclose(np.asarray(flat.dhat)[-50:, 0], 5.0, rtol=0, atol=1e-8)
+
+
+def test_settling_needs_more_than_the_windows_last_samples():
+    """A settling time after a switch is the time until ĥ stays within 2 % of h up to the next
+    switch: reached only in the window's last tenth (jitter crossing the band at the end),
+    it is no settling (NaN), not the window's length."""
+    from fpjax.estimator import settling_times
+
+    t = np.arange(0.0, 20.0, 0.01)
+    h = np.where(t < 10.0, 1.0, 1.3)
+    hh = np.where(t < 12.0, 1.0, 1.3)                  # settles 2 s after the switch at 10 s
+    hh_late = np.where(t < 19.95, 1.0, 1.3)            # in the band for the last 5 samples only
+    np.testing.assert_allclose(settling_times(t, h, hh, [10.0]), [2.0], atol=1e-9)
+    assert np.isnan(settling_times(t, h, hh_late, [10.0])[0])
+    assert settling_times(t, h, np.where(t < 10.0, 1.0, 1.3), [10.0]) == [0.0]

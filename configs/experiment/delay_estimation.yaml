@@ -44,7 +44,8 @@ variants:
                 ridge: 1.0e-10, info_min: 1.0e-6, fit_tol: 0.9, h_min: 0.0, h_max: 2.0}
 notes: |
   rms_hhat_tail(_rec): RMS of ĥ - h over the last third; settle_h_after_steps: time after each
-  switching time (0, 30, 60 s) until |ĥ - h| stays within 2 % of h (null: never). The model
+  switching time (30 and 60 s) until |ĥ - h| stays within 2 % of h up to the next switch or
+  the end (null: never, or only for the last tenth of that window). The model
   delay follows an estimate at most dt per step (1 s/s), so a 0.3 s step takes >= 0.3 s.
   unexcited_tail (bank): share of the tail where the bank's least-squares information was
   below estimator.info_min (ĥ held there).
