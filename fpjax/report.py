@@ -33,6 +33,7 @@ from matplotlib.colors import LogNorm, Normalize, TwoSlopeNorm  # noqa: E402
 
 # the analytic overlays (also importable from here, as before)
 from fpjax.analysis import pi_delay_margin, small_gain_bound  # noqa: E402,F401
+from fpjax.studies.sweep.axes import DERIVED_LABELS  # noqa: E402
 
 METRICS = ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "iae", "effort")
 GRID_KINDS = ("values", "linspace", "logspace")
@@ -397,7 +398,7 @@ def growth_maps(jobs: Sequence[Job], path: Path, *, overlay=None) -> list[str]:
 # Axis labels of the jobs being reported (from their manifests: the family's knob table);
 # derived axes, and directories written before manifests carried labels, use these.
 _LABELS: dict = {}
-_DERIVED_LABELS = {"controller.h_ratio": "ĥ / h (model / true delay)"}
+_DERIVED_LABELS = DERIVED_LABELS  # a derived axis's label (declared with the axis)
 
 
 def _axis_label(name: str) -> str:

@@ -36,6 +36,7 @@ MC_KINDS = ("uniform", "normal", "truncnormal", "loguniform")
 SPEC_KINDS = GRID_KINDS + MC_KINDS
 # Axes that are not knobs themselves but set one: name -> (target knob, base knob).
 DERIVED = {"controller.h_ratio": ("controller.h", "plant.h")}
+DERIVED_LABELS = {"controller.h_ratio": "ĥ / h (model / true delay)"}
 
 
 class Axis(NamedTuple):

@@ -429,7 +429,8 @@ def _plain(v, knob=None):
 def _manifest(p: dict, first_chunk: int) -> dict:
     """``manifest.json``: the run's identity and layout, and what a report needs."""
     fam, dsg, spec = p["family"], p["design"], p["spec"]
-    labels = {a.name: fam.table.label(a.name) for a in dsg.axes}
+    labels = {a.name: sw.DERIVED_LABELS.get(a.name) or fam.table.label(a.name)
+              for a in dsg.axes}
     labels.update({k: fam.table.label(k) for k in ("plant.h", "controller.h")
                    if k in fam.table})
     plain = lambda v: list(v) if isinstance(v, tuple) else v  # noqa: E731
