@@ -714,10 +714,16 @@ def spectral_growth(sp: Spectrum, *, K: int, dt: float,
     Ritz residual ``r = |h_{m+1,m} y_m|`` (first order for a well-conditioned eigenvalue).
     Stable if ``σ < -tol``, unstable if ``σ > tol``; marginal if ``|σ| <= tol`` with
     ``tol <= RESOLVED_TOL``; undetermined if the tolerance is wider than that (note
-    ``spectrum unconverged``) or no Ritz vector reaches x (``no mode reaches x``)."""
+    ``spectrum unconverged``) or no Ritz vector reaches x (``no mode reaches x``). A rotation
+    that left the float range (``H`` or ``X`` not finite: a unit vector grew beyond ~1e308
+    over one rotation, as a tangent that overflows in the trajectory method) gives
+    ``σ = +inf``, unstable, note ``overflow``."""
     H, X = sp.H, sp.X
     dtype = H.dtype
     m = H.shape[-1]
+    blown = ~(jnp.all(jnp.isfinite(H)) & jnp.all(jnp.isfinite(X)))
+    H = jnp.where(blown, jnp.zeros_like(H), H)  # the eigensolver sees finite numbers
+    X = jnp.where(blown, jnp.zeros_like(X), X)
     theta, Y = ritz(H)
     res = jnp.abs(H[m, m - 1]) * jnp.abs(Y[m - 1, :])  # (m,)
     xz = jnp.einsum("jln,ji->iln", X.astype(Y.dtype), Y)  # (m, L, n) Ritz vectors' x
@@ -749,6 +755,11 @@ def spectral_growth(sp: Spectrum, *, K: int, dt: float,
     tol = jnp.where(any_ok, tol, nan)
     verdict = jnp.where(any_ok, verdict, UNDETERMINED)
     note = jnp.where(any_ok, note, NOTE_NO_MODE)
+    rate = jnp.where(blown, jnp.inf, rate)
+    freq = jnp.where(blown, nan, freq)
+    tol = jnp.where(blown, nan, tol)
+    verdict = jnp.where(blown, UNSTABLE, verdict)
+    note = jnp.where(blown, NOTE_OVERFLOW, note)
     return Growth(rate.astype(dtype), freq.astype(dtype), tol.astype(dtype),
                   verdict.astype(jnp.int32)), note.astype(jnp.int32)
 

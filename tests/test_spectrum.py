@@ -270,3 +270,22 @@ def test_ritz_values_come_from_one_eigensolver_call_per_matrix():
             wn = np.linalg.eigvals(np.asarray(H[i, :8, :]))
             np.testing.assert_allclose(np.sort_complex(np.asarray(w[i])), np.sort_complex(wn),
                                        rtol=1e-12, atol=1e-12)
+
+
+def test_a_rotation_that_overflows_is_unstable_not_undetermined():
+    """A loop whose free response leaves the float range within one rotation of its buffers
+    ([4]'s predictor with kp = -1000 on Table II's motor, dt = 10 ms: the prediction removes
+    the delay, so the positive feedback multiplies the state by ~8000 each step): the
+    spectrum's Arnoldi data are not finite; σ = +inf, unstable, note overflow, as for a tangent
+    that overflows in the trajectory method (it was NaN, 'no mode reaches x')."""
+    import fpjax
+    from fpjax import families
+    from fpjax.stability import NOTES, UNSTABLE
+
+    loop, p = families.get("scalar").make(
+        "lechappe", {"plant.a": -1 / 1.1, "plant.b": 894 / 1.1, "plant.h": 0.5,
+                     "reference.levels": [700.0], "controller.kp": -1000.0}, dt=0.01,
+        h_max=1.0)
+    met = fpjax.simulate(loop, p, 4.0, stability="spectrum").metrics
+    assert np.isposinf(float(met.growth_rate)) and int(met.verdict) == UNSTABLE
+    assert NOTES[int(met.growth_note)] == "overflow"
