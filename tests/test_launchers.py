@@ -88,6 +88,14 @@ def test_an_interpolation_that_does_not_resolve_names_its_setting(monkeypatch):
         check_interpolations(cfg)
     monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "3")
     check_interpolations(cfg)
+    # on fpjax-sweep's command line it would fail inside Hydra (the directory's name reads the
+    # overrides): refused before Hydra starts
+    line = ["study=mc_table2", "sweep.part=${oc.env:SLURM_ARRAY_TASK_ID}/${oc.env:NOPE_COUNT}"]
+    with pytest.raises(SystemExit):
+        fpjax.cli.sweep.check_env_overrides(line)
+    monkeypatch.setenv("NOPE_COUNT", "4")
+    fpjax.cli.sweep.check_env_overrides(line)
+    fpjax.cli.sweep.check_env_overrides(["sweep.part=${oc.env:UNSET_X,0}/4"])  # a default
 
 
 @pytest.mark.slow

@@ -448,9 +448,23 @@ def _cpu_devices() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
 
 
+def check_env_overrides(argv: list[str]) -> None:
+    """An override reading an environment variable that is not set (``sweep.part=
+    ${oc.env:SLURM_ARRAY_TASK_ID}/...`` outside a SLURM array job) would fail inside Hydra,
+    while it names the job's directory, in a traceback: say so first."""
+    for a in argv:
+        for var, default in re.findall(r"\$\{oc\.env:([A-Za-z_][A-Za-z0-9_]*)(,[^}]*)?\}", a):
+            if var not in os.environ and not default:
+                fail(FpjaxInputError(
+                    f"{a}: its ${{...}} does not resolve (Environment variable {var!r} not "
+                    "found): set that variable, or give the value itself (e.g. sweep.part=0/4 "
+                    "outside a SLURM array job)"))
+
+
 def main() -> None:
     """Console entry point (``fpjax-sweep``)."""
     _cpu_devices()
+    check_env_overrides(sys.argv[1:])
     check_new_axes(sys.argv[1:])
     sys.argv = [sys.argv[0]] + _argv(sys.argv[1:])
     _hydra_main()
