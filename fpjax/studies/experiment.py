@@ -554,7 +554,8 @@ class VehicleWriter:
     def line(self, e) -> str:
         met = e["metrics"]
         return (f"{e['label']:<40} rms_e_tail[x,y,z]={fmt(met['rms_e_tail'])}  "
-                f"rms_e1_tail={fmt(met['rms_e1_tail'])}  diverged={met['diverged']}")
+                f"rms_e1_tail={fmt(met['rms_e1_tail'])}  diverged={met['diverged']}  "
+                f"growth_rate={fmt(met['growth_rate'])}  verdict={met['verdict']}")
 
     def header(self, spec, fam, entries) -> dict:
         from fpjax.simulate import METRIC_NAMES
@@ -594,13 +595,18 @@ class VehicleWriter:
         lines = [f"# fpjax-sim: {spec.name or 'UAV simulation'}", "",
                  f"plant `uav` (seed §IV-B), dt = {_shown(spec, 'dt')} s, T = {spec.T} s, RMS "
                  f"over the last {tail:.3g} of the horizon; per axis x / y / z in m", "",
-                 "| run | rms_e_tail | rms_e1_tail | max_abs_e_tail | diverged | t_diverge |",
-                 "|---|---|---|---|---|---|"]
+                 "| run | rms_e_tail | rms_e1_tail | max_abs_e_tail | diverged | t_diverge "
+                 "| σ [1/s] | ω [rad/s] | verdict |",
+                 "|---|---|---|---|---|---|---|---|---|"]
         for e in entries:
             m = e["metrics"]
             lines.append(f"| {e['label']} | " + " | ".join(
                 fmt(m[k]) for k in ("rms_e_tail", "rms_e1_tail", "max_abs_e_tail", "diverged",
-                                     "t_diverge")) + " |")
+                                     "t_diverge", "growth_rate", "growth_freq"))
+                + f" | {m['verdict']} |")
+        lines += ["", "σ: growth rate of the loop's free response (from the trajectory: the "
+                  "UAV loop is nonlinear), ω its frequency; verdict from σ against its own "
+                  "uncertainty (fpjax.stability)."]
         if spec.notes:
             lines += ["", str(spec.notes).strip()]
         return "\n".join(lines) + "\n"
