@@ -117,6 +117,25 @@ def test_a_structural_setting_as_an_axis_from_python_names_the_structure():
                              axes={"controller.r": ["values", 1, 2]}), log=None)
 
 
+def test_a_swept_knob_is_named_by_its_axis_not_by_its_unused_base_value():
+    """The base plant.h (1 s) is replaced by the axis: a buffer too short for the axis names
+    the axis's largest delay (it named the base value, whose fix failed again); a negative h
+    beside an h_ratio axis is named by the plant.h axis, with the axis as the fix."""
+    base = dict(family="scalar", scheme="pi", T=2.0, values=VALUES)
+    with pytest.raises(FpjaxInputError, match=r"plant.h = 2 s \(from sweep axis plant.h\)"):
+        plan_sweep(SweepSpec(**base, structure={"dt": 0.01, "h_max": 0.5},
+                             axes={"plant.h": ["values", 0.2, 2.0]}), log=None)
+    with pytest.raises(FpjaxInputError, match=r"^plant.h=-0.5 \(from sweep axis plant.h.*"
+                                              r"change the values of axis plant.h$"):
+        plan_sweep(SweepSpec(**base, structure={"dt": 0.01, "h_max": 1.5},
+                             axes={"controller.h_ratio": ["values", 0.5, 1.0],
+                                   "plant.h": ["values", -0.5, 1.0]}), log=None)
+    with pytest.raises(FpjaxInputError, match=r"plant.a = nan"):  # a value no axis replaces
+        plan_sweep(SweepSpec(**{**base, "values": {**VALUES, "plant.a": float("nan")}},
+                             structure={"dt": 0.01, "h_max": 1.5},
+                             axes={"plant.h": ["values", 0.2, 1.0]}), log=None)
+
+
 def test_load_as_dataframe_and_dataset(cli_study):
     out, summary, _ = cli_study
     pd = pytest.importorskip("pandas")

@@ -291,7 +291,14 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
         base = fam.complete(dict(spec.values or {}), structure)
     except KeyError as err:
         raise FpjaxInputError(str(err).strip('"')) from None
-    fam.check_values(base, structure)
+    try:  # a base value an axis replaces is never run: its axis is checked first (below)
+        fam.check_values(base, structure)
+        deferred = None
+    except FpjaxInputError as err:
+        targets = {sw.DERIVED.get(a, (a,))[0] for a in ax_names}
+        if not any(re.search(rf"(^|\W){re.escape(k)}\b", str(err)) for k in targets):
+            raise  # about a value no axis replaces
+        deferred = err
     vec = {k: int(np.size(v)) for k, v in base.items()
            if np.ndim(v) == 1 or isinstance(v, (list, tuple))}
     axes = sw.parse_axes(tree, fam.table.numeric, vec, structural=fam.table.structural)
@@ -319,15 +326,28 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
             raise FpjaxInputError(f"{n['axes']}: axis {ax.name} produced non-finite values")
     # swept (and drawn) values get the checks a set value gets: the knob table's type and
     # range of every swept knob's column, named by its axis (the delays: check_delays below)
-    for ax in axes:
+    # (the axes the user's values come from first, then the derived ones, whose values are
+    # made of theirs: a negative h is named by the plant.h axis, not by ĥ = ratio · h)
+    for ax in sorted(axes, key=lambda a: a.name in sw.DERIVED):
         where = f" (from sweep axis {ax.name}, in {n['axes']})"
         if ax.name in sw.DERIVED:  # a derived axis: the knob it sets
-            tgt = sw.DERIVED[ax.name][0]
-            fam.table.check({tgt: cols[tgt]}, where=where)
-            continue
-        knob = next((k for k in vec if ax.name.startswith(k + ".")), ax.name)
-        fam.table.check({knob: dsg.columns[ax.name]}, where=where)  # the values as drawn
+            tgt, column = sw.DERIVED[ax.name][0], cols[sw.DERIVED[ax.name][0]]
+        else:
+            tgt = next((k for k in vec if ax.name.startswith(k + ".")), ax.name)
+            column = dsg.columns[ax.name]  # the values as drawn
+        try:
+            fam.table.check({tgt: column}, where=where)
+        except FpjaxInputError as err:  # the fix is the axis's values, not one set value
+            raise FpjaxInputError(str(err).split(": set e.g.")[0]
+                                  + f": change the values of axis {ax.name}") from None
     swept = {sw.DERIVED.get(ax.name, (ax.name,))[0] for ax in axes}
+    if deferred is not None:
+        cap = fam.capacity(structure)
+        sw.check_delays(dsg, cols, dt=dt, capacity=cap)  # a swept delay: named by its axis
+        # the base with each swept knob at one of its (checked) values: what still fails is
+        # a value no axis replaces
+        fam.check_values({**base, **{k: np.asarray(cols[k])[0] for k in swept
+                                     if k in cols and k in base}}, structure)
     # a knob no axis sets is checked (and named in a refusal) by its one value, not its column
     fam.check_used({k: base[k] if k in base and k not in swept else v for k, v in cols.items()},
                    structure, [scheme], where=f" (in {n['axes']} or the base values)",
