@@ -811,12 +811,13 @@ def _axes_text(job: Job) -> str:
 
 def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
                  metric: str | None = None, overlay: str | None = None, marks=None,
-                 title: str | None = None) -> Path:
+                 title: str | None = None, log=None) -> Path:
     """Write ``report.md`` (or ``report.html``) and figures into ``out`` for the sweep
     directories ``dirs`` (several: side by side). Report options default to the first job's
     ``report`` config section, then to :data:`fpjax.studies.sweep.plan.REPORT_DEFAULTS`
     (``fmt`` None: that default's format, md). Directories that hold the same study (one
-    fingerprint) are reported once, the later ones named in the Jobs list."""
+    fingerprint) are reported once, the later ones named in the Jobs list. ``log`` (one line
+    each): an ``overlay`` that could not be drawn, and why (the report says it too)."""
     from fpjax.studies.sweep.plan import REPORT_DEFAULTS
     from fpjax.studies.sweep.tables import resolve_metric
 
@@ -878,6 +879,9 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
                + ("The last panel overlays every job's stability boundary." if len(jobs) > 1
                   else ""), ""]
         md += [f"- {n}" for n in notes] + ([""] if notes else [])
+        for note in notes:
+            if log is not None and "not drawn" in note:
+                log(note)
         gjobs = [j for j in jobs if has_growth(j)]
         if gjobs:  # the jobs that measured σ (the others named)
             p = out / "growth.png"
@@ -897,6 +901,12 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
         p = out / "lines.png"
         line_plots(jobs, metric, p)
         md += ["## Along the axis", "", f"![lines]({p.name})", ""]
+    if overlay and n_grid != 2:  # overlays draw on a grid's maps of two axes
+        why = (f"overlay {overlay} not drawn: it is drawn on the maps of a grid of two axes; "
+               f"this study's grid has {n_grid}")
+        md += [f"- {why}", ""]
+        if log is not None:
+            log(why)
     if j0.manifest["samples"] > 1 or n_grid == 0:
         p = out / "cdf.png"
         cdfs(jobs, p)

@@ -64,6 +64,11 @@ def test_delay_margin_sweep_agrees_with_analysis(tmp_path, sweep_cli):
     text = (out / "report.md").read_text()
     assert "delay margin of the continuous PI loop" in text
     assert (out / "heatmap.png").stat().st_size > 10_000
+    # an overlay this study's axes cannot carry is said where the command runs, too
+    said = []
+    report.build_report([out], tmp_path / "sg", overlay="small_gain", log=said.append)
+    assert said == ["pi: overlay small_gain not drawn: it needs axes controller.p0 and "
+                    "plant.db_rel; this study's axes are plant.h, controller.kp"]
 
 
 @pytest.mark.slow
@@ -150,6 +155,9 @@ def test_monte_carlo_report_with_time_varying_delay(tmp_path, sweep_cli):
     with np.load(out / "traj.npz") as z:
         assert z["x"].shape[0] == 12 and z["worst"].sum() == 3
         assert set(tables.worst_indices(t, "rms_e_tail", 3)) <= set(z["idx"].tolist())
+    said = []  # an overlay on a study without a grid of two axes
+    report.build_report([out], tmp_path / "dm", overlay="delay_margin", log=said.append)
+    assert said and "overlay delay_margin not drawn" in said[0]
     text = (out / "report.md").read_text()
     for f in ("cdf.png", "error_bands.png", "worst.png"):
         assert (out / f).stat().st_size > 5_000 and f in text

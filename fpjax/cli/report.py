@@ -45,7 +45,8 @@ def main(argv=None) -> int:
                                                      else args.overlay)
     try:
         path = report.build_report(jobs, Path(args.out or root), fmt=args.format,
-                                   metric=args.metric, overlay=overlay)
+                                   metric=args.metric, overlay=overlay,
+                                   log=lambda m: print(f"fpjax-report: {m}", file=sys.stderr))
     except KeyError as err:
         print(f"fpjax: error: {err.args[0]}", file=sys.stderr)
         return 2
