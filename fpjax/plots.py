@@ -71,9 +71,10 @@ def error_figure(t, runs, path, unit="r/min"):
     _save(fig, axes, path)
 
 
-def disturbance_figure(t, runs, path, h_of_run):
+def disturbance_figure(t, runs, path, h_of_run, unit="r/min"):
     """d1(t) against the prediction d̂1(t+ĥ) made ĥ earlier (Fig. 5, top), for the runs that
-    predict the disturbance. The prediction is drawn at the time it is meant for."""
+    predict the disturbance. The prediction is drawn at the time it is meant for (d1 acts on
+    x', so its unit is the state's per second)."""
     runs = [r for r in runs if r["uses_observer"]]
     if not runs:
         return False
@@ -86,6 +87,7 @@ def disturbance_figure(t, runs, path, h_of_run):
         lim = np.nanpercentile(np.abs(run["d1"][s]), 99) if len(t[s]) else 1.0
         if np.isfinite(lim) and lim > 0:
             ax.set_ylim(-2.5 * lim, 2.5 * lim)
+        ax.set_ylabel(f"d1 [{unit}/s]")
         ax.set_title(run["title"], fontsize=10)
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)

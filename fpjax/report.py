@@ -700,6 +700,7 @@ def worst_figure(jobs: Sequence[Job], metric: str, k: int, path: Path) -> bool:
         xr = xr[:, 0] if xr.ndim == 2 else xr
         ax.plot(t, xr, "k--", lw=0.8, label="x_r (first)")
         ax.set_title(f"{job.label}: worst scenarios by {metric}", fontsize=10)
+        ax.set_ylabel("x (tracked output)")
         ax.legend(fontsize=7, ncol=4, loc="best")
         ax.grid(alpha=0.3)
         fin = np.concatenate([np.asarray(tr["x"][idx.index(s)]).ravel() for s in worst] + [xr])
@@ -901,6 +902,10 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
         p = out / "lines.png"
         line_plots(jobs, metric, p)
         md += ["## Along the axis", "", f"![lines]({p.name})", ""]
+    elif n_grid > 2:
+        md += ["## Maps", "", f"No heat-map and no σ map: the grid has {n_grid} axes, and maps "
+               "are drawn over two (every cell is a row of `results.csv`; "
+               "`fpjax.studies.load(dir, as_=\"xarray\")` slices it).", ""]
     if overlay and n_grid != 2:  # overlays draw on a grid's maps of two axes
         why = (f"overlay {overlay} not drawn: it is drawn on the maps of a grid of two axes; "
                f"this study's grid has {n_grid}")

@@ -118,6 +118,8 @@ def test_multirun_report_side_by_side(tmp_path, capsys, sweep_cli):
     assert err.count("is already finished in") == 2 and "compiled in" not in err
     assert "3 job(s) side by side" in err
     assert len(report.find_jobs(tmp_path / "mr")) == 3
+    assert all(any(d.iterdir()) for d in (tmp_path / "mr").iterdir() if d.is_dir())  # no
+    # empty directory left for the jobs that found their study done
     # a finished study copied to another directory: found, reported once
     shutil.copytree(jobs[1], tmp_path / "mr" / "copy")
     rc, err = _report_cli(capsys, str(tmp_path / "mr"))

@@ -234,6 +234,7 @@ def execute(cfg: DictConfig, out: Path, log=_log, named: bool = False) -> dict:
     if twin is not None:  # e.g. a default value written out: the same study, already done
         log(f"fpjax-sweep: {out}: the same study (fingerprint {p['fingerprint']}) is already "
             f"finished in {twin}: nothing to compute; its results are there")
+        remove_if_empty(out)  # (the directory Hydra made for this job holds nothing)
         return json.loads((twin / "summary.json").read_text())
     return run_sweep(p["spec"], Path(out), part=part, steal=cfg.sweep.get("steal", True),
                      progress=cfg.sweep.get("progress", True), log=log, names=CONFIG_NAMES,
@@ -278,6 +279,10 @@ def _hydra_main(cfg: DictConfig) -> float:
     except FpjaxInputError as err:
         remove_if_empty(out)
         fail(err)
+    except KeyboardInterrupt:
+        print(f"fpjax-sweep: interrupted; the chunks verified so far are kept in {out}: run "
+              "the same command again to resume", file=sys.stderr)
+        raise SystemExit(130) from None
     return float(summary["failure_rate"])
 
 

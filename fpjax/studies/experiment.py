@@ -278,6 +278,15 @@ def prepare(spec, names: Mapping | None = None, log=_note):
                            T_key=n["T"], dt_key="dt")
         params = rf.make_params(values, dtype)
         rf.check_params(params, structure, scheme)
+        if st["stability"] == "spectrum":
+            from fpjax.simulate import spectral_loop
+
+            if not spectral_loop(rf.system(scheme, structure)):
+                raise FpjaxInputError(
+                    f"{n['stability']}=spectrum needs a linear time-invariant loop, but the "
+                    f"loop of {scheme}{where or ''} is nonlinear or its true delay varies in "
+                    f"time: use {n['stability']}=trajectory (or true: the trajectory estimate "
+                    "for such loops)")
         run.update(family=rf, structure=structure, values=values, params=params,
                    dtype=jnp.dtype(dtype).name,
                    stability=_stability_for(st, structure, values, n, log))
@@ -488,8 +497,8 @@ class TrackingWriter:
             x, xr = np.asarray(tr.x)[:, 0], np.asarray(tr.x_r)[:, 0]
             td = e["metrics"]["t_diverge"]
             prun.append({
-                "title": f"{e['label']}: {sch.description}" + (
-                    f"  — DIVERGED at t = {td:.2f} s" if e["metrics"]["diverged"] else ""),
+                "title": (f"DIVERGED at t = {td:.2f} s — " if e["metrics"]["diverged"]
+                          else "") + f"{e['label']}: {sch.description}",
                 "x": x, "x_r": xr, "x_r_ahead": np.asarray(tr.x_r_ahead)[:, 0],
                 "prediction": np.asarray(tr.X)[:, 0], "pred_name": sch.predicts,
                 "preview": sch.preview, "e": x - xr,
