@@ -37,8 +37,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from fpjax.cache import lookups
-
 from fpjax.simulate import simulate_batch
+from fpjax.validate import check_horizon_steps, check_record_every, check_run, whole_number
 
 AXIS = "batch"
 
@@ -254,8 +254,6 @@ def simulator(system, T: float, *, record_every: int = 0, checkpoint_every: int 
     shape; numeric values (delays, gains, references, ...) never recompile. A ``record_every``
     that records nothing (more than the run's steps) or does not fit the loop's delay block is
     refused here (:func:`fpjax.validate.check_record_every`)."""
-    from fpjax.validate import check_horizon_steps, check_record_every
-
     check_horizon_steps(T, system.dt)
     record_every = check_record_every(record_every, T, system.dt,
                                       block=getattr(system, "block", 0))
@@ -278,14 +276,10 @@ class Checked:
         self.fn, self.system = fn, system
 
     def __call__(self, params):
-        from fpjax.validate import check_run
-
         check_run(self.system, params, batched=True)
         return self.fn(params)
 
     def lower(self, params, *args, **kwargs):
-        from fpjax.validate import check_run
-
         check_run(self.system, params, batched=True)
         return self.fn.lower(params, *args, **kwargs)
 
@@ -322,8 +316,6 @@ def run_in_chunks(fn, batch, chunk: int, on_chunk=None, start_chunk: int = 0):
     out)`` is called after each chunk with host (NumPy) results. Returns the list of per-chunk
     host results (``None`` for chunks below ``start_chunk``, which are skipped).
     """
-    from fpjax.validate import whole_number
-
     c = whole_number(chunk)
     if c is None or c < 1:
         raise ValueError(f"chunk={chunk!r} must be a whole number >= 1 (scenarios per call)")

@@ -145,7 +145,8 @@ class Family:
     # several plant configs (or is the default one), the user's choice stays
     plant_config: str | None = None
     # knobs a preset may carry for every scheme of a study (a study file or tune.yaml sets the
-    # observer pole for the observer-based schemes of a multirun over controllers): a front-end
+    # observer pole, or the disturbance predictor, for the observer-based schemes of a
+    # multirun over controllers): a front-end
     # passes them as ``carried`` to :meth:`check_used` unless the user set them (on its command
     # line) or swept them; the library refuses them like any other unused setting
     preset_knobs: tuple = (P0_KNOB, DISTURBANCE_KNOB)
