@@ -560,6 +560,7 @@ def line_plots(jobs: Sequence[Job], metric: str, path: Path) -> None:
     a1.legend(fontsize=8)
     a1.grid(alpha=0.3)
     a2.set_ylabel("diverged [%]")
+    a2.set_ylim(-3, 103)  # a share: the whole range, also where nothing diverged
     a2.set_xlabel(_axis_label(ax0["name"]))
     a2.grid(alpha=0.3)
     if _is_log(ax0):
@@ -820,7 +821,7 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
     fingerprint) are reported once, the later ones named in the Jobs list. ``log`` (one line
     each): an ``overlay`` that could not be drawn, and why (the report says it too)."""
     from fpjax.studies.sweep.plan import REPORT_DEFAULTS
-    from fpjax.studies.sweep.tables import resolve_metric
+    from fpjax.studies.sweep.tables import CATEGORICAL, categorical_message, resolve_metric
 
     jobs, same = [], []
     for d in dirs:  # one study in two directories (named by different overrides): once
@@ -846,6 +847,8 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
     fmt = REPORT_DEFAULTS["format"] if fmt is None else fmt
     asked = metric or str(rep["metric"])
     metric = resolve_metric(asked, list(jobs[0].table))
+    if metric in CATEGORICAL:
+        raise KeyError(categorical_message(metric))
     if metric is None:
         raise KeyError(f"metric {asked!r} not in the results; available: "
                        f"{[k for k in jobs[0].table if k not in ('scenario', 'grid', 'draw')]}")

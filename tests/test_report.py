@@ -69,6 +69,8 @@ def test_delay_margin_sweep_agrees_with_analysis(tmp_path, sweep_cli):
     report.build_report([out], tmp_path / "sg", overlay="small_gain", log=said.append)
     assert said == ["pi: overlay small_gain not drawn: it needs axes controller.p0 and "
                     "plant.db_rel; this study's axes are plant.h, controller.kp"]
+    with pytest.raises(KeyError, match="metric=verdict is a category"):  # not a quantity
+        report.build_report([out], tmp_path / "v", metric="verdict")
 
 
 @pytest.mark.slow

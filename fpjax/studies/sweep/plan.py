@@ -42,6 +42,7 @@ import numpy as np
 from fpjax import families
 from fpjax.knobs import whole_number as _whole
 from fpjax.studies.sweep import axes as sw
+from fpjax.studies.sweep import tables
 from fpjax.studies.sweep.tables import resolve_metric
 from fpjax.simulate import STABILITY_OPTIONS
 from fpjax.validate import (FpjaxInputError, check_horizon, check_record_every, positive_number,
@@ -370,6 +371,8 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
                                                "growth_freq", "growth_tol", "verdict")] + [
         f"{m}.{o}" if len(outs) > 1 else m for m in METRICS[:5] for o in outs]
     metric = str(rep["metric"])
+    if metric in tables.CATEGORICAL:
+        raise FpjaxInputError(tables.categorical_message(metric, n["report.metric"]))
     if resolve_metric(metric, metric_cols) is None and metric != "effort":
         raise FpjaxInputError(f"{n['report.metric']}={metric} is not a metric; choose one of "
                               f"{list(dict.fromkeys(METRICS + tuple(metric_cols)))}")

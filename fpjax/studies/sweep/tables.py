@@ -53,6 +53,16 @@ def resolve_metric(name: str, columns: Sequence[str]) -> str | None:
     return None
 
 
+# metrics that are codes, not quantities: no map, percentile or ranking of them means anything
+CATEGORICAL = ("verdict", "growth_note", "diverged")
+
+
+def categorical_message(name: str, key: str = "metric") -> str:
+    return (f"{key}={name} is a category, not a quantity to map or rank: the σ map "
+            "(growth.png) marks every cell's verdict and the report counts them; choose a "
+            "numeric metric, e.g. rms_e_tail or growth_rate")
+
+
 PCTS = (5, 50, 95)
 
 
