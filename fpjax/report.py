@@ -344,10 +344,14 @@ def growth_maps(jobs: Sequence[Job], path: Path, *, overlay=None) -> list[str]:
     fig, axs = _panels(ncol)
     mesh = None
 
-    def boundary(ax, vals, worst, color, label):
-        if np.nanmin(worst) < 0 < np.nanmax(worst) and min(worst.shape) > 1:
-            ax.contour(vals[0], vals[1], np.nan_to_num(worst.T, nan=lim), levels=[0.0],
-                       colors=[color], linewidths=1.8)
+    def boundary(ax, vals, worst, color, label, undetermined):
+        # no boundary through cells whose σ is not resolved (masked: contoured around)
+        known = np.where(undetermined, np.nan, worst)
+        if np.nanmin(known) < 0 < np.nanmax(known) and min(worst.shape) > 1:
+            ax.contour(vals[0], vals[1],
+                       np.ma.masked_array(np.nan_to_num(worst.T, nan=lim),
+                                          mask=np.asarray(undetermined).T),
+                       levels=[0.0], colors=[color], linewidths=1.8)
             ax.plot([], [], color=color, lw=1.8, label=label)
 
     for ax, job, (vals, worst, notst, inf) in zip(axs, jobs, data):
@@ -369,7 +373,7 @@ def growth_maps(jobs: Sequence[Job], path: Path, *, overlay=None) -> list[str]:
                        label="undetermined (σ not resolved)")
         worst = np.where(inf, lim, worst)
         _overlay(ax, job, ga, vals, overlay, notes)
-        boundary(ax, vals, worst, "k", "σ = 0 (stability boundary)")  # on top of the overlay
+        boundary(ax, vals, worst, "k", "σ = 0 (stability boundary)", und > 0)  # over overlay
         _map_axes(ax, ga, xs_log, ys_log)
         ax.set_xlim(xe[0], xe[-1])
         ax.set_ylim(ye[0], ye[-1])
@@ -381,7 +385,8 @@ def growth_maps(jobs: Sequence[Job], path: Path, *, overlay=None) -> list[str]:
     if extra:
         ax = axs[len(jobs)]
         for i, (job, (vals, worst, notst, inf)) in enumerate(zip(jobs, data)):
-            boundary(ax, vals, np.where(inf, lim, worst), COLORS[i % 10], job.label)
+            boundary(ax, vals, np.where(inf, lim, worst), COLORS[i % 10], job.label,
+                     _grid_verdicts(job)[1] > 0)
             ax.plot([], [], color=COLORS[i % 10], lw=0, marker="s",
                     label=f"{job.label}: {100 * (1 - notst.mean()):.0f} % stable")
         _map_axes(ax, ga, xs_log, ys_log)
