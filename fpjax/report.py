@@ -497,7 +497,8 @@ def _overlay(ax, job: Job, ga, vals, overlay, notes):
         p_fine = np.geomspace(pv.min(), pv.max(), 60) if pv.min() > 0 else np.linspace(
             pv.min(), pv.max(), 60)
         bnd = small_gain_bound(p_fine, r, h, rule)
-        for sgn in (1, -1):
+        shown = np.isfinite(bnd) & (np.abs(bnd) <= np.nanmax(np.abs(vals[1 - ip])))
+        for sgn in (1, -1) if shown.any() else ():  # (none inside the map: no line, no label)
             xy = (p_fine, sgn * bnd) if ip == 0 else (sgn * bnd, p_fine)
             ax.plot(*xy, color="w", lw=2.2)
             ax.plot(*xy, color="k", lw=1.0, ls="--",
