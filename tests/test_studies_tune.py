@@ -230,7 +230,10 @@ def test_library_messages_name_the_spec_fields():
                         ({"params": {}}, r"nothing to tune.*params\.controller\.kp"),
                         ({"ranges": {"plant.h": (0.5, 3.0)}}, r"^ranges\.plant\.h reaches"),
                         ({"ranges": {"sim.tail_fraction": (0.0, 1.0)}},
-                         r"^sim\.tail_fraction=0 \(in ranges\.sim\.tail_fraction\) must be > 0"),
+                         r"^sim\.tail_fraction=0 \(in ranges\.sim\.tail_fraction\) must be > 0"
+                         r".*: change the bounds of ranges\.sim\.tail_fraction$"),
+                        ({"params": {"controller.fsp.tf": {}}},
+                         r"controller\.fsp\.tf is a setting of scheme filtered_smith"),
                         ({"params": {"controller.kp": {"init": -1.0}}},
                          r"^params\.controller\.kp: transform log .* init must be > 0")):
         with pytest.raises(FpjaxInputError, match=match):

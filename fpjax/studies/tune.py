@@ -336,8 +336,15 @@ def scalar_knobs(family, structure: Mapping) -> list:
 
 
 def _not_here(family, knob: str) -> str:
+    from fpjax import schemes
+
     k = family.table.get(knob)
     if k is None:
+        owners = [n for n in schemes.names(family.name)
+                  if knob in {q.name for q in schemes.get(n).knobs}]
+        if owners:  # another scheme's own knob
+            return (f"{knob} is a setting of scheme {' and '.join(owners)}, not of the tuned "
+                    f"controller: choose controller={owners[0]}, or remove it")
         return f"{knob} is not a setting of plant family {family.name}"
     if k.group and not k.structural and k.kind == "float":
         need = GROUP_NEEDS.get(k.group)
@@ -455,7 +462,11 @@ def _ranges(spec, family, structure, n) -> dict:
             raise FpjaxInputError(f"{where} must be [low, high] with finite low <= high, got "
                                   f"{v!r}")
         if k in family.table:  # both ends inside the knob's own range
-            family.table[k].check_array(np.array([lo, hi]), f" (in {where})")
+            try:
+                family.table[k].check_array(np.array([lo, hi]), f" (in {where})")
+            except FpjaxInputError as err:  # the fix is the range, not one set value
+                raise FpjaxInputError(str(err).split(": set e.g.")[0]
+                                      + f": change the bounds of {where}") from None
         out[k] = (lo, hi)
     return out
 
@@ -908,13 +919,17 @@ def plots(out, hist, before, after, summ, st, scheme):
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
     keys = ["cost_mean", f"cost_cvar{alpha:g}", "cost_max"]
     xs = np.arange(len(keys))
-    vb = [summ[0][k] for k in keys]
-    va = [summ[1][k] for k in keys]
-    a1.bar(xs - 0.2, vb, 0.4, label="default")
-    a1.bar(xs + 0.2, va, 0.4, label="tuned")
+    vb = np.array([summ[0][k] for k in keys], float)
+    va = np.array([summ[1][k] for k in keys], float)
+    fin = np.concatenate([vb, va])
+    top = float(np.max(fin[np.isfinite(fin)])) if np.isfinite(fin).any() else 1.0
+    # an infinite value (a diverged scenario in the set) has no bar: its label says so
+    a1.bar(xs - 0.2, np.where(np.isfinite(vb), vb, np.nan), 0.4, label="default")
+    a1.bar(xs + 0.2, np.where(np.isfinite(va), va, np.nan), 0.4, label="tuned")
     for x, b, a in zip(xs, vb, va):
-        a1.text(x - 0.2, b, f"{b:.3g}", ha="center", va="bottom", fontsize=8)
-        a1.text(x + 0.2, a, f"{a:.3g}", ha="center", va="bottom", fontsize=8)
+        for dx, v in ((-0.2, b), (0.2, a)):
+            a1.text(x + dx, v if np.isfinite(v) else top, f"{v:.3g}" if np.isfinite(v)
+                    else "inf\n(diverged)", ha="center", va="bottom", fontsize=8)
     a1.set_yscale("log")
     a1.set_xticks(xs, ["mean", f"CVaR {alpha:g}", "max"])
     a1.set_ylabel(f"held-out {st['cost']}")
@@ -922,8 +937,10 @@ def plots(out, hist, before, after, summ, st, scheme):
                  f"{summ[1]['n_diverged']})", fontsize=9)
     a1.legend()
     for lab, ev in (("default", before), ("tuned", after)):
-        c = np.sort(ev["cost"])
-        a2.plot(c, np.arange(1, c.size + 1) / c.size, label=lab)
+        c = np.sort(np.asarray(ev["cost"], float))
+        n = c.size
+        c = c[np.isfinite(c)]  # (the curve stops short of 1 by the diverged share)
+        a2.plot(c, np.arange(1, c.size + 1) / max(n, 1), label=lab)
     a2.set_xscale("log")
     a2.set_xlabel(f"held-out {st['cost']} per scenario")
     a2.set_ylabel("CDF")
