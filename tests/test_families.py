@@ -152,3 +152,20 @@ def test_python_errors_name_the_setting_and_the_schemes_own_knobs():
         fam.make("proposed", {**base, "controller.p0": [1.0, 2.0]}, controller__r=1)
     with pytest.raises(FpjaxInputError, match=r"one number for plant.h"):
         fam.make("lechappe", {**base, "plant.h": np.array([0.5, 1.0])})
+
+
+def test_a_step_or_buffer_that_is_none_is_refused_by_name():
+    """dt = 0 or NaN ended in a ZeroDivisionError, h_max <= 0 blamed the delay (a delay of 0
+    "beyond the buffer"); both are named, from the family and from closed_loop."""
+    import fpjax
+
+    fam = families.get("scalar")
+    base = {"plant.a": -0.9, "plant.b": 812.7, "plant.h": 0.0, "controller.h": 0.0,
+            "reference.levels": [700.0]}
+    for kw, words in ((dict(dt=0.0), "dt must be a finite number > 0"),
+                      (dict(dt=float("nan")), "dt must be a finite number > 0"),
+                      (dict(h_max=-0.2), "h_max must be a finite number > 0")):
+        with pytest.raises(FpjaxInputError, match=words):
+            fam.make("proposed", base, **kw)
+    with pytest.raises(ValueError, match=r"dt=0.0 must be a finite number of seconds > 0"):
+        fpjax.closed_loop("lechappe", n=1, m=1, dt=0.0, capacity=10)

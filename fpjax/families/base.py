@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fpjax.knobs import Knob, KnobTable, unknown_message
-from fpjax.validate import FpjaxInputError, capacity_for
+from fpjax.validate import FpjaxInputError, capacity_for, check_positive
 
 
 def common_structure() -> tuple:
@@ -278,6 +278,9 @@ class Family:
     def capacity(self, structure: Mapping) -> int:
         """Delay-buffer length in steps for ``h_max`` at ``dt``."""
         dt, h_max = float(structure["dt"]), float(structure["h_max"])
+        check_positive("dt", dt, "Set dt to the controller step in seconds, e.g. dt=0.001.")
+        check_positive("h_max", h_max, "Set h_max to the longest delay the loop must hold, in "
+                       "seconds, e.g. h_max=2.")
         cap = capacity_for(h_max, dt)
         if cap > MAX_CAPACITY:
             raise self.error(

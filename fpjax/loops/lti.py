@@ -19,6 +19,7 @@ standard prediction), ``"lechappe"`` ([4], Table I), ``"du"`` ([6], Table I) and
 """
 from __future__ import annotations
 
+import math
 from typing import Callable, Mapping, NamedTuple
 
 import jax
@@ -253,6 +254,8 @@ def closed_loop(scheme, *, n: int, m: int, dt: float, capacity: int, r: int = 2,
         raise ValueError(str(e)) from None
     if sch.build is None:
         raise ValueError(f"scheme {sch.name} has no LTI loop (it runs on {list(sch.families)})")
+    if not (math.isfinite(float(dt)) and float(dt) > 0):
+        raise ValueError(f"dt={dt!r} must be a finite number of seconds > 0 (the control step)")
     block = int(block) if int(block) > 1 else 0
     if disturbance != "sanz" and not sch.uses_disturbance_predictor:
         raise ValueError(f"scheme {sch.name} has no disturbance predictor: "
