@@ -97,11 +97,12 @@ class Knob:
             eg = f"{eg:.4g}"
         return f"e.g. {self.name}={eg}"
 
-    def error(self, value, what: str, where: str = "", *, typed: bool = False
-              ) -> FpjaxInputError:
+    def error(self, value, what: str, where: str = "", *, typed: bool = False,
+              fix: str | None = None) -> FpjaxInputError:
         """``name must be <type>, got <value>`` (``typed``) or ``name=<value> <what>``, then
-        where it came from and the fix."""
-        hint = self._hint()
+        where it came from and the fix (``fix``: instead of the knob's own, e.g. for a value
+        that came from a sweep axis or a range rather than from one setting)."""
+        hint = self._hint() if fix is None else fix
         head = (f"{self.name} {what}, got {_show(value)!r}{where}" if typed
                 else f"{self.name}={_show(value)}{where} {what}")
         return FpjaxInputError(head + (f": set {hint}" if hint and hint.startswith("e.g.")
@@ -158,24 +159,26 @@ class Knob:
         except (TypeError, ValueError):
             raise self.error(value, "must be a number", where, typed=True) from None
 
-    def check_array(self, arr, where: str = "") -> None:
-        """Range and finiteness of a batch column (or a scalar) of this knob."""
+    def check_array(self, arr, where: str = "", fix: str | None = None) -> None:
+        """Range and finiteness of a batch column (or a scalar) of this knob (``fix``: the
+        fix a refusal names, instead of the knob's own)."""
         a = np.asarray(arr)
         if self.kind in ("float", "vector", "int", "seed") and a.dtype.kind not in "biuf":
             raise self.error(arr, "must be a number" + (" or a list of numbers"
-                                                         if self.kind == "vector" else ""), where)
+                                                         if self.kind == "vector" else ""),
+                             where, fix=fix)
         if self.kind in ("float", "vector"):
-            self._finite(a.astype(float), arr, where)
+            self._finite(a.astype(float), arr, where, fix)
         if self.kind in ("int", "seed") and a.dtype.kind == "f" and np.any(a != np.round(a)):
-            raise self.error(arr, "must hold whole numbers", where)
+            raise self.error(arr, "must hold whole numbers", where, fix=fix)
         if self.kind != "choice":
-            self._bounds(a.astype(float), arr, where)
+            self._bounds(a.astype(float), arr, where, fix)
 
-    def _finite(self, arr, value, where):
+    def _finite(self, arr, value, where, fix=None):
         if not np.all(np.isfinite(arr)):
-            raise self.error(value, "is not a finite number", where)
+            raise self.error(value, "is not a finite number", where, fix=fix)
 
-    def _bounds(self, arr, value, where):
+    def _bounds(self, arr, value, where, fix=None):
         if arr.size == 0:
             return
         bad = np.zeros(arr.shape, bool)
@@ -185,7 +188,7 @@ class Knob:
             bad |= (arr >= self.hi) if self.open_hi else (arr > self.hi)
         if np.any(bad):
             shown = value if np.ndim(value) == 0 else np.asarray(arr)[bad].ravel()[0]
-            raise self.error(shown, f"must be {self._range_text()}", where)
+            raise self.error(shown, f"must be {self._range_text()}", where, fix=fix)
 
 
 def _num(v) -> str:
@@ -308,12 +311,13 @@ class KnobTable:
                     f"{name}={_show(v)}{where} has no effect without {need}: set {switch}, or "
                     f"leave {name} at {_show(k.default)}")
 
-    def check(self, values: Mapping, where: str = "") -> None:
-        """Types, finiteness and ranges of known knobs in ``values`` (scalars or columns)."""
+    def check(self, values: Mapping, where: str = "", fix: str | None = None) -> None:
+        """Types, finiteness and ranges of known knobs in ``values`` (scalars or columns);
+        ``fix``: the fix a refusal names, instead of each knob's own."""
         for name, v in values.items():
             k = self._by_name.get(name)
             if k is not None:
-                k.check_array(v, where)
+                k.check_array(v, where, fix)
 
     def check_one(self, values: Mapping, where: str = "") -> None:
         """Values of one scenario: a scalar setting holds one number (a column of several

@@ -245,8 +245,7 @@ def check_unknown(kind: "ConfigKind", cfg: DictConfig, configured=()) -> None:
             if OmegaConf.select(cfg, path, default=None) is None:
                 continue  # null: not set
             if path not in known and not any(k.startswith(path + ".") for k in known):
-                owners = [n for n in schemes.names(kind.family.name)
-                          if path in {k.name for k in schemes.get(n).knobs}]
+                owners = schemes.owners(path, kind.family.name)
                 if owners:
                     raise FpjaxInputError(
                         f"{path} is a setting of scheme {' and '.join(owners)}, not of the "

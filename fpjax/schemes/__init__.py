@@ -204,6 +204,11 @@ def names(family: str | None = None) -> list:
     return [n for n in out if family in get(n).families]
 
 
+def owners(knob: str, family: str | None = None) -> list:
+    """The registered schemes (on ``family``, if given) that declare ``knob`` as their own."""
+    return [n for n in names(family) if knob in {k.name for k in get(n).knobs}]
+
+
 def resolve(path: str, where: str = "controller._target_") -> Scheme:
     """Import the scheme at ``path`` (``pkg.mod.obj`` or ``pkg.mod:obj``), check it, register it."""
     path = str(path)

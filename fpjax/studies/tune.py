@@ -340,8 +340,7 @@ def _not_here(family, knob: str) -> str:
 
     k = family.table.get(knob)
     if k is None:
-        owners = [n for n in schemes.names(family.name)
-                  if knob in {q.name for q in schemes.get(n).knobs}]
+        owners = schemes.owners(knob, family.name)
         if owners:  # another scheme's own knob
             return (f"{knob} is a setting of scheme {' and '.join(owners)}, not of the tuned "
                     f"controller: choose controller={owners[0]}, or remove it")
@@ -462,11 +461,8 @@ def _ranges(spec, family, structure, n) -> dict:
             raise FpjaxInputError(f"{where} must be [low, high] with finite low <= high, got "
                                   f"{v!r}")
         if k in family.table:  # both ends inside the knob's own range
-            try:
-                family.table[k].check_array(np.array([lo, hi]), f" (in {where})")
-            except FpjaxInputError as err:  # the fix is the range, not one set value
-                raise FpjaxInputError(str(err).split(": set e.g.")[0]
-                                      + f": change the bounds of {where}") from None
+            family.table[k].check_array(np.array([lo, hi]), f" (in {where})",
+                                        fix=f"change the bounds of {where}")
         out[k] = (lo, hi)
     return out
 

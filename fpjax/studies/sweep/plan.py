@@ -336,11 +336,8 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
         else:
             tgt = next((k for k in vec if ax.name.startswith(k + ".")), ax.name)
             column = dsg.columns[ax.name]  # the values as drawn
-        try:
-            fam.table.check({tgt: column}, where=where)
-        except FpjaxInputError as err:  # the fix is the axis's values, not one set value
-            raise FpjaxInputError(str(err).split(": set e.g.")[0]
-                                  + f": change the values of axis {ax.name}") from None
+        # the fix is the axis's values, not one set value
+        fam.table.check({tgt: column}, where=where, fix=f"change the values of axis {ax.name}")
     swept = {sw.DERIVED.get(ax.name, (ax.name,))[0] for ax in axes}
     if deferred is not None:
         cap = fam.capacity(structure)
