@@ -89,9 +89,12 @@ def restore_cache():
 @pytest.mark.slow
 def test_second_identical_fpjax_sim_in_a_fresh_process_compiles_nothing_it_wrote(
         tmp_path, default_build_env):
-    # fpjax's own threshold, so the user's build (the suite's compiles are faster than it)
+    # fpjax's own threshold, so the user's build (the suite's compiles are faster than it),
+    # and a program that compiles for well over that threshold on a fast machine too (the
+    # proposed loop with its growth rate: 0.9 s where pi at T = 2 took 0.3 s, at the threshold)
     root = tmp_path / "cache"
-    argv = ["controller=pi", "T=2", "plots=false", "record_every=0",
+    argv = ["controller=proposed", "controller.r=1", "controller.p0=1", "T=20", "plots=false",
+            "record_every=0",
             f"hydra.run.dir={tmp_path / 'run'}"]
     base = default_build_env()
     first = _drive(tmp_path, root, *argv, base=base)
