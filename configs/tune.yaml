@@ -11,7 +11,7 @@ defaults:
   - tune/uncertainty: table2      # the Monte-Carlo uncertainty the objective averages over
   - tune/optimizer: adam
   - _self_
-  - optional tune/plant: ${plant}   # a plant's own tuning preset (tune/plant/uav.yaml)
+  - optional tune/plant: ${plant}   # a plant's own tuning preset (tune/plant/uav.yaml, servo.yaml, ...)
   - experiment: null
 
 dt: 0.01             # training step [s] (structural); held-out evaluation uses eval.dt

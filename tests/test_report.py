@@ -44,7 +44,7 @@ def _report_cli(capsys, *argv):
 
 
 @pytest.mark.slow
-def test_delay_margin_sweep_agrees_with_analysis(tmp_path, sweep_cli):
+def test_delay_margin_sweep_agrees_with_analysis(tmp_path, capsys, sweep_cli):
     """fpjax-sweep on the pi scheme (P only, exact model, no disturbance): stable below the
     analytic delay margin, divergent above it; the report overlays the same curve."""
     kp = 5e-3
@@ -71,6 +71,8 @@ def test_delay_margin_sweep_agrees_with_analysis(tmp_path, sweep_cli):
                     "plant.db_rel; this study's axes are plant.h, controller.kp"]
     with pytest.raises(KeyError, match="metric=verdict is a category"):  # not a quantity
         report.build_report([out], tmp_path / "v", metric="verdict")
+    rc, err = _report_cli(capsys, str(out), "--metric", "verdict", "--out", str(tmp_path / "v"))
+    assert rc == 2 and "error: --metric verdict is a category" in err  # the option, named
 
 
 @pytest.mark.slow

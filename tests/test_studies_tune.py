@@ -168,6 +168,59 @@ def test_uav_tuning_runs_through_the_cli(tmp_path):
     assert np.isfinite(obj) and obj < 1e300
 
 
+# fpjax-tune on the state-space plants (configs/tune/plant/<plant>.yaml): the pole-placement
+# rate over each plant's own uncertainty, the scalar plants' knobs removed
+SS_PRESETS = {
+    "servo": {"plant.h", "plant.dA_rel.1.1", "plant.dB_rel.1.0"},
+    "unstable2": {"plant.h", "plant.dA_rel.1.0", "plant.dB_rel.1.0"},
+    "dcmotor_ss": {"plant.da_rel", "plant.db_rel", "plant.h", "disturbance.d"},
+}
+
+
+@pytest.mark.parametrize("plant", sorted(SS_PRESETS))
+def test_state_space_presets_tune_the_pole_placement_rate(plant):
+    from fpjax.cli.tune import spec_from_cfg
+
+    spec = spec_from_cfg(_compose([f"plant={plant}"]))
+    assert families.get(spec.family).name == "statespace"
+    assert set(spec.params) == {"controller.lam"} and set(spec.ranges) == SS_PRESETS[plant]
+    P = st.prepare(spec)  # every default of the preset is a setting of this plant
+    assert [s.knob for s in P["specs"]] == ["controller.lam"]
+
+
+@pytest.mark.slow
+def test_state_space_tuned_file_names_its_plant_and_runs_in_fpjax_sim(tmp_path):
+    """fpjax-tune plant=servo (tiny): the tuned file selects the servo (the run's plant
+    choice), and fpjax-sim runs it there with the tuning scenario's reference."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+
+    from fpjax.cli import sim as sim_cli
+    from fpjax.cli.paths import config_dir
+    from fpjax.cli.tune import run_cfg
+
+    small = ["plant=servo", "T=0.6", "tune.steps=1", "tune.batch=2", "eval.n=2",
+             "tune.log_every=0", "plots=false"]
+    with initialize_config_dir(config_dir=config_dir(), version_base=None):
+        cfg = compose("tune", overrides=small, return_hydra_config=True)
+    HydraConfig.instance().set_config(cfg)
+    try:
+        assert np.isfinite(run_cfg(cfg, tmp_path))
+    finally:
+        HydraConfig.instance().cfg = None
+    text = (tmp_path / "tuned" / "tuned.yaml").read_text()
+    assert "  - override /plant: servo\n" in text and "lam:" in text
+    with initialize_config_dir(config_dir=config_dir(), version_base=None):
+        scfg = compose("sim", overrides=[
+            "+tuned=tuned", f"hydra.searchpath=[file://{tmp_path}]", "disturbance=none",
+            "reference=steps", "reference.levels=[0.0,1.0]", "reference.times=[0.5]",
+            "h_max=0.2", "T=0.6", "record_every=0", "plots=false"])
+    assert scfg.plant.name == "servo"
+    entries = sim_cli.execute(scfg, tmp_path / "sim")
+    assert entries[0]["settings"]["controller.lam"] == pytest.approx(
+        float(text.split("lam:")[1].split()[0]))
+
+
 def _err(overrides, match):
     from fpjax.cli.tune import run_cfg
 

@@ -48,7 +48,12 @@ def main(argv=None) -> int:
                                    metric=args.metric, overlay=overlay,
                                    log=lambda m: print(f"fpjax-report: {m}", file=sys.stderr))
     except KeyError as err:
-        print(f"fpjax: error: {err.args[0]}", file=sys.stderr)
+        msg = str(err.args[0])
+        if msg.startswith("metric="):  # the library names its argument; here, the option
+            msg = (f"--metric {msg[len('metric='):]}" if args.metric is not None else
+                   f"the sweep's report.metric={msg[len('metric='):]} (choose another with "
+                   "--metric)")
+        print(f"fpjax: error: {msg}", file=sys.stderr)
         return 2
     except NotReady as err:  # changed under us (a rerun rebuilding it, say)
         print(f"fpjax: error: {err}", file=sys.stderr)

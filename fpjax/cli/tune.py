@@ -4,6 +4,7 @@
     fpjax-tune tune/params=gains_observer controller.r=1 controller.p0=2
     fpjax-tune controller=lechappe tune.risk=mean tune.steps=40
     fpjax-tune plant=uav                             # the UAV's gains k1p, k1d, k2p, k2d
+    fpjax-tune plant=servo                           # a state-space plant's pole rate λ
     fpjax-tune --config-name tune_optuna -m          # the Optuna baseline (mode=evaluate)
 
 Outputs in the run dir: ``loss_curve.png``, ``history.json``, ``metrics_before_after.{json,csv}``,
@@ -131,7 +132,18 @@ def spec_from_cfg(cfg: DictConfig):
         eval=EvalSpec(n=g(ev, "n", 256), seed=g(ev, "seed", 1000003), dt=g(ev, "dt"),
                       T=g(ev, "T"), chunk=g(ev, "chunk", 256)),
         dtype=str(cfg.get("dtype", "float64")), name=g(t, "name", "tuned"),
-        plots=_plain(cfg.get("plots", True)), carried=carried_presets(kind.family))
+        plots=_plain(cfg.get("plots", True)), carried=carried_presets(kind.family),
+        plant_config=_plant_choice())
+
+
+def _plant_choice():
+    """The plant config this run composed (``plant=servo``), for the tuned file; None outside
+    a Hydra run."""
+    try:
+        choice = HydraConfig.get().runtime.choices.get("plant")
+    except ValueError:
+        return None
+    return str(choice) if choice else None
 
 
 def _outdir() -> Path:

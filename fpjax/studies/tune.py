@@ -153,6 +153,9 @@ class TuneSpec:
     # knobs whose base value a front-end's preset carries for every scheme (see
     # fpjax.families.base.Family.preset_knobs): not refused where the scheme never reads them
     carried: tuple = ()
+    # the plant config the tuned file selects (``override /plant: <it>``): a front-end that
+    # picked one (fpjax-tune plant=servo); None: the family's own (Family.plant_config), if any
+    plant_config: str | None = None
 
 
 def _log(msg: str) -> None:
@@ -268,6 +271,10 @@ def check_settings(spec: TuneSpec, names: Mapping | None = None) -> dict:
         raise FpjaxInputError(f"{n['name']}={spec.name!r} must be a plain file name, e.g. "
                               f"{n['name']}=tuned")
     s["name"] = name
+    pc = spec.plant_config
+    if pc is not None and (not isinstance(pc, str) or not pc or "/" in pc or pc.startswith(".")):
+        raise FpjaxInputError(f"plant_config={pc!r} must be None or a plant config's name, "
+                              "e.g. plant_config='servo'")
     blk = spec.block
     if str(blk) != "auto":
         blk = _int(n, "block", blk, 0, " or auto", eg="auto")
@@ -571,7 +578,8 @@ def prepare(spec: TuneSpec, names: Mapping | None = None) -> dict:
     return dict(settings=st, family=family, scheme=scheme, structure=structure, dtype=dtype,
                 base=base, specs=specs, ranges=ranges, sampler=sampler, lo=lo, hi=hi,
                 system=system, block=block, train_base=train_base, init_vals=init_vals,
-                make_batch=make_batch, eval=ev, names=n)
+                make_batch=make_batch, eval=ev, names=n,
+                plant_config=spec.plant_config or family.plant_config)
 
 
 def _problem(P):
@@ -742,9 +750,9 @@ def evaluate(spec: TuneSpec, values: Mapping | None = None, *, names: Mapping | 
 # The tuning run
 # ------------------------------------------------------------------------------------------
 def tuned_yaml(P, values: Mapping, note: str) -> str:
-    """A ``# @package _global_`` config that pins the controller (and, for a family with one
-    plant config, ``Family.plant_config``, the plant) and the tuned values, with the structure
-    and the controller's other settings (those its loop reads) they were tuned for."""
+    """A ``# @package _global_`` config that pins the controller (and the plant config,
+    ``TuneSpec.plant_config`` or else ``Family.plant_config``) and the tuned values, with the
+    structure and the controller's other settings (those its loop reads) they were tuned for."""
     import yaml
 
     from fpjax import schemes
@@ -779,8 +787,9 @@ def tuned_yaml(P, values: Mapping, note: str) -> str:
     body = yaml.dump(nested, default_flow_style=False, allow_unicode=True, sort_keys=False)
     est = str(s.get("estimator.name", "none"))  # an estimator travels with its tuned gains
     extra = f"\n  - override /estimator: {est}" if est != "none" else ""
-    if P["family"].plant_config:
-        extra = f"\n  - override /plant: {P['family'].plant_config}" + extra
+    plant = P.get("plant_config", P["family"].plant_config)
+    if plant:
+        extra = f"\n  - override /plant: {plant}" + extra
     head = "" if path is not None else f"\n  - override /controller: {P['scheme']}"
     defaults = head + extra
     return (f"# @package _global_\n# {note}\n# use: fpjax-sim --config-dir <this run dir> "
