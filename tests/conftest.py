@@ -90,8 +90,8 @@ def sweep_cli(monkeypatch):
     that are a test's input, not its subject: the CLI's own process is tested in test_sweep and
     test_store): ``run(cwd, *overrides, multirun=False)``, failing the test unless it exits
     with 0. It runs on this process's devices (its host-device-count setting
-    neither starts the backend nor stays in the environment), and the logging handlers Hydra
-    adds are removed after it."""
+    neither starts the backend nor stays in the environment), with Hydra's logging left
+    unconfigured (and any handler it adds removed after it)."""
     from hydra.core.global_hydra import GlobalHydra
 
     from fpjax.cli import sweep as cli
@@ -100,8 +100,13 @@ def sweep_cli(monkeypatch):
         jax.devices()  # the backend started first: the CLI's host-device count cannot reach it
         monkeypatch.chdir(cwd)
         monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+        # Hydra's logging left unconfigured: configuring it (logging.config.dictConfig) closes
+        # every live handler of the process, which took pytest's own output capture with it
+        # where an earlier test in this worker had made a handler (every test after failed
+        # with "I/O operation on closed file")
         monkeypatch.setattr(sys, "argv", ["fpjax-sweep", *(["-m"] if multirun else []), *args,
-                                          "sweep.progress=false"])
+                                          "sweep.progress=false", "hydra/job_logging=none",
+                                          "hydra/hydra_logging=none"])
         GlobalHydra.instance().clear()
         saved = _logging_state()
         got = 0

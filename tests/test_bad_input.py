@@ -111,6 +111,9 @@ SIM = [
     (['controller=proposed', 'controller.disturbance=finite_time', 'controller.ft.lam=[0.9,1.5,2,3,5,8]'], 'controller.ft.lam'),
     (['controller=proposed', 'controller.disturbance=finite_time', 'controller.ft.lam=[1.1,1.5]'], 'controller.ft.lam'),
     (['controller=proposed', 'controller.disturbance=finite_time', 'controller.r=5'], 'controller.r=5: controller.disturbance=finite_time supports r <= 4'),
+    (['controller=fsa', 'controller.gain_rule=factorial'], 'controller.gain_rule=factorial has no effect: controller fsa has no disturbance observer'),
+    (['controller=proposed', 'controller.disturbance=finite_time', 'controller.gain_rule=factorial'], 'controller.gain_rule=factorial has no effect: it sets the gains of the linear disturbance observer, unused with controller.disturbance=finite_time'),
+    (['controller=lechappe', 'controller.kp=0.001', 'controller.ki=0.001', 'controller.lam=5'], 'controller.lam=5 has no effect: it only sets the PI gains by the double-pole rule, and controller.kp and controller.ki are given'),
     (['controller=proposed', 'controller.disturbance=finite_time', 'estimator=gradient'], 'controller.disturbance=finite_time with an online delay estimator'),
     (['plant=uav', 'controller=proposed', 'plant.substeps=0'], 'plant.substeps'),
     (['plant=uav', 'controller=proposed', 'plant.substeps=1.5'], 'plant.substeps'),
@@ -199,6 +202,23 @@ def test_fpjax_sim_refuses_with_the_setting_and_the_fix(overrides, words, no_com
     msg = str(err.value)
     assert words in msg, msg
     assert FIX.search(msg), f"no fix named: {msg}"
+
+
+def test_an_order_set_on_the_command_line_for_a_scheme_without_a_predictor_is_refused(
+        no_compiles):
+    """controller.r is carried for every scheme where a config file sets it (tune.yaml, a
+    study's multirun over controllers), refused where the command line sets it for a scheme
+    that never reads it (it was ignored)."""
+    from fpjax.studies.experiment import prepare
+
+    from fpjax.cli.sim import spec_from_cfg
+
+    over = ["controller=lechappe", "controller.r=1"]
+    with pytest.raises(FpjaxInputError, match="controller.r=1 has no effect: controller "
+                       "lechappe has no disturbance predictor, so its order is never read"):
+        prepare(spec_from_cfg(_compose("sim", ["T=20", *over]), over), log=lambda *a: None)
+    over = ["controller=proposed", "controller.r=1"]  # read there
+    prepare(spec_from_cfg(_compose("sim", ["T=20", *over]), over), log=lambda *a: None)
 
 
 def test_the_cli_prints_the_message_without_a_traceback(tmp_path):

@@ -26,8 +26,7 @@ def _values(**over):
 
 
 def _structure(est, **over):
-    return dict(estimator__name=est, plant__delay__varying=True, dt=DT, h_max=H_MAX,
-                controller__r=1, **over)
+    return dict(estimator__name=est, plant__delay__varying=True, dt=DT, h_max=H_MAX, **over)
 
 
 class _Runner:

@@ -297,8 +297,8 @@ def test_servo_study_from_python_gives_the_cli_rows(tmp_path, sweep_cli):
         values={"plant.h": 0.05, "controller.lam": 20.0,
                 "reference.levels": [0.0, 1.0], "reference.times": [0.5],
                 "reference.amp": 0.2, "reference.omega": 3.0},
-        structure={"dt": 1e-3, "h_max": 0.2, "controller.r": 1},
-        report={"trajectories": 2, "worst": 4})
+        structure={"dt": 1e-3, "h_max": 0.2},  # (the study's r = 1: lechappe has no
+        report={"trajectories": 2, "worst": 4})  # disturbance predictor to read it)
     py = tmp_path / "py"
     run_sweep(spec, py)
     assert (py / "report.md").is_file()

@@ -32,6 +32,15 @@ def _compose(overrides):
         return compose("tune", overrides=overrides)
 
 
+def _compose_sim(overrides):
+    from hydra import compose, initialize_config_dir
+
+    from fpjax.cli.paths import config_dir
+
+    with initialize_config_dir(config_dir=config_dir(), version_base=None):
+        return compose("sim", overrides=overrides)
+
+
 def test_import_does_not_import_hydra():
     code = ("import sys, fpjax.studies.tune; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('hydra', 'omegaconf')))")
@@ -47,7 +56,8 @@ def _small(**over):
               ranges={"plant.da_rel": (-0.3, 0.3), "plant.db_rel": (-0.3, 0.3),
                       "plant.h": (0.8, 1.2), "disturbance.d": (0.0, 10.0)},
               T=2.0, steps=2, batch=2, log_every=0, plots=False, eval=st.EvalSpec(n=2),
-              carried=("controller.p0",))  # tune.yaml's p0 = 2, carried for every scheme
+              carried=("controller.p0", "controller.r"))  # tune.yaml's p0 = 2 and r = 1,
+    # carried for every scheme
     kw.update(over)
     return st.TuneSpec(**kw)
 
@@ -188,33 +198,34 @@ def test_state_space_presets_tune_the_pole_placement_rate(plant):
     assert [s.knob for s in P["specs"]] == ["controller.lam"]
 
 
+def test_the_tuned_file_names_the_plant_choice_of_the_hydra_run(monkeypatch):
+    from types import SimpleNamespace
+
+    from fpjax.cli import tune as cli_tune
+
+    assert cli_tune._plant_choice() is None  # no Hydra run: the family's own, if any
+    run = SimpleNamespace(runtime=SimpleNamespace(choices={"plant": "servo"}))
+    monkeypatch.setattr(cli_tune.HydraConfig, "get", staticmethod(lambda: run))
+    assert cli_tune._plant_choice() == "servo"
+
+
 @pytest.mark.slow
-def test_state_space_tuned_file_names_its_plant_and_runs_in_fpjax_sim(tmp_path):
+def test_state_space_tuned_file_names_its_plant_and_runs_in_fpjax_sim(tmp_path, monkeypatch):
     """fpjax-tune plant=servo (tiny): the tuned file selects the servo (the run's plant
     choice), and fpjax-sim runs it there with the tuning scenario's reference."""
-    from hydra import compose, initialize_config_dir
-    from hydra.core.hydra_config import HydraConfig
-
     from fpjax.cli import sim as sim_cli
-    from fpjax.cli.paths import config_dir
-    from fpjax.cli.tune import run_cfg
+    from fpjax.cli import tune as cli_tune
 
+    monkeypatch.setattr(cli_tune, "_plant_choice", lambda: "servo")  # as in a Hydra run
     small = ["plant=servo", "T=0.6", "tune.steps=1", "tune.batch=2", "eval.n=2",
              "tune.log_every=0", "plots=false"]
-    with initialize_config_dir(config_dir=config_dir(), version_base=None):
-        cfg = compose("tune", overrides=small, return_hydra_config=True)
-    HydraConfig.instance().set_config(cfg)
-    try:
-        assert np.isfinite(run_cfg(cfg, tmp_path))
-    finally:
-        HydraConfig.instance().cfg = None
+    assert np.isfinite(cli_tune.run_cfg(_compose(small), tmp_path))
     text = (tmp_path / "tuned" / "tuned.yaml").read_text()
     assert "  - override /plant: servo\n" in text and "lam:" in text
-    with initialize_config_dir(config_dir=config_dir(), version_base=None):
-        scfg = compose("sim", overrides=[
-            "+tuned=tuned", f"hydra.searchpath=[file://{tmp_path}]", "disturbance=none",
-            "reference=steps", "reference.levels=[0.0,1.0]", "reference.times=[0.5]",
-            "h_max=0.2", "T=0.6", "record_every=0", "plots=false"])
+    scfg = _compose_sim(["+tuned=tuned", f"hydra.searchpath=[file://{tmp_path}]",
+                         "disturbance=none", "reference=steps", "reference.levels=[0.0,1.0]",
+                         "reference.times=[0.5]", "h_max=0.2", "T=0.6", "record_every=0",
+                         "plots=false"])
     assert scfg.plant.name == "servo"
     entries = sim_cli.execute(scfg, tmp_path / "sim")
     assert entries[0]["settings"]["controller.lam"] == pytest.approx(

@@ -72,6 +72,10 @@ FINITE_TIME_KNOBS = ("controller.ft.L", "controller.ft.eps", "controller.ft.lam"
 P0_KNOB = "controller.p0"
 # the disturbance predictor's choice (structural): read only by schemes that have one
 DISTURBANCE_KNOB = "controller.disturbance"
+# the disturbance predictor's order and its linear observer's gain rule (structural): read
+# only by schemes that have one (the rule only by the linear one)
+ORDER_KNOB = "controller.r"
+GAIN_RULE_KNOB = "controller.gain_rule"
 
 # the largest delay buffer (in steps) a loop may be built with: 2^24 float64 entries per
 # buffer row already take 128 MiB per scenario
@@ -149,7 +153,7 @@ class Family:
     # multirun over controllers): a front-end
     # passes them as ``carried`` to :meth:`check_used` unless the user set them (on its command
     # line) or swept them; the library refuses them like any other unused setting
-    preset_knobs: tuple = (P0_KNOB, DISTURBANCE_KNOB)
+    preset_knobs: tuple = (P0_KNOB, DISTURBANCE_KNOB, ORDER_KNOB)
     # what an experiment of this family runs and writes (fpjax.studies.experiment):
     # "replace": a variant without schemes targets the observer-based schemes and replaces
     # their base run; "extend": it targets every compared scheme, after its base run
@@ -219,6 +223,25 @@ class Family:
                 and str(dist) != str(self.table[DISTURBANCE_KNOB].default)):
             out[DISTURBANCE_KNOB] = (f"controller {name} has no disturbance predictor, so the "
                                      f"choice of one is never read: choose one of {dp}")
+        order = dict(structure or {}).get(ORDER_KNOB)
+        if (not obs and order is not None and ORDER_KNOB in self.table
+                and not isinstance(order, bool) and order != self.table[ORDER_KNOB].default):
+            out[ORDER_KNOB] = (f"controller {name} has no disturbance predictor, so its order "
+                               f"is never read: choose one of {dp}")
+        rule = dict(structure or {}).get(GAIN_RULE_KNOB)
+        if (obs != "sanz" and rule is not None and GAIN_RULE_KNOB in self.table
+                and str(rule) != str(self.table[GAIN_RULE_KNOB].default)):
+            out[GAIN_RULE_KNOB] = (
+                f"it sets the gains of the linear disturbance observer, unused with "
+                f"controller.disturbance={obs}: set controller.disturbance=sanz" if obs else
+                f"controller {name} has no disturbance observer, so its gain rule is never "
+                f"read: choose one of {dp}")
+        for rate, (sets, what) in dict(self.rule_knobs).items():
+            if (rate in values and rate in self.table
+                    and not (set_only and is_default(self.table[rate], values[rate]))
+                    and all(values.get(k) is not None for k in sets)):
+                out[rate] = (f"it only sets {what}, and {' and '.join(sets)} are given: leave "
+                             "them unset (null) for the rule to set them")
         for knob in (P0_KNOB,) + FINITE_TIME_KNOBS:
             if (knob not in values or knob not in self.table
                     or set_only and is_default(self.table[knob], values[knob])):
