@@ -548,6 +548,8 @@ def line_plots(jobs: Sequence[Job], metric: str, path: Path) -> None:
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True)
     ax0 = jobs[0].grid_axes[0]
     for i, job in enumerate(jobs):
+        if [a["name"] for a in job.grid_axes] != [a["name"] for a in (ax0,)]:
+            continue  # a job beside it with another grid (or none): not on this axis
         vals, med, fail = _grid_values(job, metric)
         x = vals[0]
         c = COLORS[i % 10]
@@ -911,6 +913,10 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
         p = out / "lines.png"
         line_plots(jobs, metric, p)
         md += ["## Along the axis", "", f"![lines]({p.name})", ""]
+        axis = [a["name"] for a in jobs[0].grid_axes]
+        off = [j.label for j in jobs if [a["name"] for a in j.grid_axes] != axis]
+        if off:
+            md += [f"Not in this figure (not swept along {axis[0]}): {', '.join(off)}.", ""]
     elif n_grid > 2:
         md += ["## Maps", "", f"No heat-map and no σ map: the grid has {n_grid} axes, and maps "
                "are drawn over two (every cell is a row of `results.csv`; "

@@ -75,6 +75,21 @@ def test_delay_margin_sweep_agrees_with_analysis(tmp_path, capsys, sweep_cli):
     assert rc == 2 and "error: --metric verdict is a category" in err  # the option, named
 
 
+def test_a_job_without_the_first_jobs_grid_axis_is_left_out_of_the_lines_and_said(
+        tmp_path, sweep_cli):
+    """fpjax-report over a 1-D grid beside a Monte-Carlo study (no grid): the lines figure
+    draws the grid job alone and the report says which job it leaves out (an IndexError)."""
+    for name, axes, extra in (("a", "{plant: {h: [values, 0.5, 1.0]}}", []),
+                              ("b", "{plant: {da_rel: [uniform, -0.1, 0.1]}}",
+                               ["sweep.samples=3"])):
+        sweep_cli(tmp_path, "T=0.5", "dt=0.01", f"sweep.axes={axes}", *extra,
+                  "report.enabled=false", f"hydra.run.dir={tmp_path / 'H' / name}")
+    path = report.build_report(report.find_jobs(tmp_path / "H"), tmp_path / "H")
+    text = path.read_text()
+    assert (tmp_path / "H" / "lines.png").stat().st_size > 10_000
+    assert "Not in this figure (not swept along plant.h): lechappe (b)." in text
+
+
 @pytest.mark.slow
 def test_multirun_report_side_by_side(tmp_path, capsys, sweep_cli):
     sweep_cli(tmp_path, "controller=lechappe,fsa", "T=3", "dt=0.01",

@@ -235,6 +235,8 @@ def test_rank_deficient_b_is_refused_with_the_setting_named():
 def test_config_matrices_are_lists_of_rows_and_uncertainty_entries_are_axes():
     with pytest.raises(FpjaxInputError, match=r"plant.dA_rel must be written as a list of rows"):
         plant_kind(_compose("sim", "plant=dcmotor_ss", "+plant.dA_rel=0.1"))
+    with pytest.raises(FpjaxInputError, match=r"plant.A must be a matrix of numbers"):
+        plant_kind(_compose("sim", "plant=servo", "disturbance=none", "plant.A=[[0,1],[0]]"))
     cfg = _compose("sim", "plant=servo", "disturbance=none")
     kind = plant_kind(cfg)
     assert kind.name == "statespace" and kind.family.dims == (2, 1, 1, True)

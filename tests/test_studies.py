@@ -162,6 +162,8 @@ def test_importing_the_study_api_and_the_report_imports_no_hydra():
           samples=1),
      r"the sweep has 1e\+09 scenarios, more than one study may hold \(1e\+08\)"),
     (dict(stability="sometimes"), r"stability='sometimes' must be true, false, auto, full, trajectory or spectrum"),
+    (dict(axes={"plant.h": ["values", 0.5, 1.0]}, samples=5),  # five copies of each cell
+     r"samples=5 draws nothing: no axis is a distribution .* set samples=0, or make an axis"),
     (dict(T=-1), r"T must be a finite number > 0"),
 ])
 def test_bad_settings_are_refused_naming_the_setting(kw, match):

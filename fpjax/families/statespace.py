@@ -376,7 +376,11 @@ class StateSpaceFamily(Family):
         if config:
             for key in MATRICES:
                 v = raw.get(key)
-                if v is not None and np.ndim(v) < 2:
+                try:
+                    flat = v is not None and np.ndim(v) < 2
+                except ValueError:  # ragged rows: named by _dims below
+                    flat = False
+                if flat:
                     raise FpjaxInputError(
                         f"{key} must be written as a list of rows in a config, e.g. "
                         f"{key}=[[{_show_num(v)}]] for a 1×1 matrix, got {v!r}")

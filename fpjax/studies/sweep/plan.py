@@ -314,12 +314,18 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
         log(f"fpjax-sweep: {total:,} scenarios: laying out and checking their settings "
             "before anything runs (large studies take a while here; progress follows per "
             "chunk)")
+    varying = bool(structure.get("plant.delay.varying", False))
+    if st["samples"] > 0 and all(a.is_grid for a in axes) and not varying:
+        # (with a time-varying delay each draw has its own jitter and walk)
+        raise FpjaxInputError(
+            f"{n['samples']}={st['samples']} draws nothing: no axis is a distribution (uniform, "
+            f"normal, truncnormal, loguniform), so the {st['samples']} draws of each grid point "
+            f"would be the same scenario: set {n['samples']}=0, or make an axis a distribution")
     dsg = sw.design(axes, st["samples"], st["seed"], key=n["samples"])
     follow = {}
     if ("controller.h" in fam.table and "controller.h" not in base
             and fam.table["controller.h"].default is None):
         follow["controller.h"] = "plant.h"  # ĥ = h per scenario: it follows a swept h
-    varying = bool(structure.get("plant.delay.varying", False))
     cols = sw.knob_columns(dsg, base, follow=follow, vector_knobs=tuple(vec),
                            jitter_seed=varying)
     for ax in axes:
