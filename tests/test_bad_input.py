@@ -111,6 +111,8 @@ SIM = [
     (['controller=proposed', 'controller.disturbance=finite_time', 'controller.ft.lam=[0.9,1.5,2,3,5,8]'], 'controller.ft.lam'),
     (['controller=proposed', 'controller.disturbance=finite_time', 'controller.ft.lam=[1.1,1.5]'], 'controller.ft.lam'),
     (['controller=proposed', 'controller.disturbance=finite_time', 'controller.r=5'], 'controller.r=5: controller.disturbance=finite_time supports r <= 4'),
+    (['estimator=timestamp', '+estimator.gamma=7'], 'estimator.gamma=7 has no effect: estimator timestamp does not read it (it reads estimator.lag, estimator.quantum'),
+    (['+estimator.gamma=7'], 'estimator.gamma=7 has no effect without an online delay estimator: set estimator=<kind>'),
     (['controller=fsa', 'controller.gain_rule=factorial'], 'controller.gain_rule=factorial has no effect: controller fsa has no disturbance observer'),
     (['controller=proposed', 'controller.disturbance=finite_time', 'controller.gain_rule=factorial'], 'controller.gain_rule=factorial has no effect: it sets the gains of the linear disturbance observer, unused with controller.disturbance=finite_time'),
     (['controller=lechappe', 'controller.kp=0.001', 'controller.ki=0.001', 'controller.lam=5'], 'controller.lam=5 has no effect: it only sets the PI gains by the double-pole rule, and controller.kp and controller.ki are given'),

@@ -14,13 +14,14 @@ DT, H_MAX, CAND = 0.02, 1.0, 51  # grid: every step in [0, 1] s
 A, B = -0.9090909090909091, 812.7272727272727
 
 
-def _values(**over):
+def _values(est="bank", **over):
     v = {"plant.a": A, "plant.b": B, "plant.da_rel": 0.0, "plant.db_rel": 0.0,
          "disturbance.d": 0.0, "plant.h": 0.6, "controller.h": 0.4,
          "reference.levels": [700.0], "reference.amp": 100.0, "reference.omega": 0.3,
          "plant.delay.levels": [0.8], "plant.delay.times": [12.0],
-         "estimator.h_max": H_MAX,
-         "estimator.mu": 0.98}  # a 1-s error window at dt = 0.02 s (mu = 0.99 at dt = 0.01 s)
+         "estimator.h_max": H_MAX}
+    if est == "bank":  # (the bank's own: refused on another estimator, which never reads it)
+        v["estimator.mu"] = 0.98  # a 1-s error window at dt = 0.02 s (0.99 at dt = 0.01 s)
     v.update(over)
     return v
 
@@ -35,7 +36,8 @@ class _Runner:
     def __init__(self, scheme, est, T, **structure):
         self.structure = _structure(est, **structure)
         self.scheme = scheme
-        self.loop, _ = FAMILY.make(scheme, _values(), **self.structure)
+        self.est = est
+        self.loop, _ = FAMILY.make(scheme, _values(est), **self.structure)
         self.traces = 0
 
         def sim(p):
@@ -45,7 +47,7 @@ class _Runner:
         self.fn = jax.jit(sim)
 
     def params(self, **over):
-        return FAMILY.make(self.scheme, _values(**over), **self.structure)[1]
+        return FAMILY.make(self.scheme, _values(self.est, **over), **self.structure)[1]
 
     def run(self, **over):
         res = self.fn(self.params(**over))

@@ -208,11 +208,21 @@ def test_an_override_of_a_swept_knob_is_refused():
     with pytest.raises(FpjaxInputError, match=r"plant.h=0.7 sets a knob that this study sweeps "
                                               r"\(sweep.axes.plant.h\)"):
         check_override_conflicts(["plant.h", "plant.db_rel"], ["T=3", "plant.h=0.7"])
-    with pytest.raises(FpjaxInputError, match=r"sweep.axes.controller.h_ratio"):
+    with pytest.raises(FpjaxInputError, match=r"sweep.axes.controller.h_ratio.*remove the axis "
+                                              r"\(~sweep.axes.controller.h_ratio\) and sweep "
+                                              r"controller.h itself: sweep.axes.controller.h="
+                                              r"\[values,0.9\]"):  # 0.9 is no ratio
         check_override_conflicts(["controller.h_ratio"], ["controller.h=0.9"])
     with pytest.raises(FpjaxInputError, match=r"sweep.axes.reference.levels.0"):
         check_override_conflicts(["reference.levels.0"], ["reference.levels=[500]"])
     check_override_conflicts(["controller.h_ratio"], ["plant.h=0.7", "sweep.samples=3"])  # fine
+
+
+def test_a_value_a_ratio_axis_replaces_is_refused_from_python():
+    with pytest.raises(FpjaxInputError, match=r"controller.h=0.7 is replaced by the axis "
+                                              r"controller.h_ratio of axes"):
+        plan_sweep(spec(values={**spec().values, "controller.h": 0.7},
+                        axes={"controller.h_ratio": ["values", 0.8, 1.2]}), log=None)
 
 
 def test_a_new_axis_without_plus_says_to_add_plus():

@@ -133,10 +133,14 @@ def check_override_conflicts(axis_names, overrides) -> None:
         if k.startswith(("sweep.", "hydra.", "report.")) or k not in sets:
             continue
         ax = sets[k]
-        raise FpjaxInputError(
-            f"{k}={val} sets a knob that this study sweeps (sweep.axes.{ax}): the axis would "
-            f"replace it. Drop the override, or sweep that value: sweep.axes.{ax}=[values,{val}]"
-            + ("" if ax == k else f" (or remove the axis with ~sweep.axes.{ax})"))
+        if ax in DERIVED:  # the axis is a ratio to another knob: the value is not one of it
+            fix = (f"Drop the override, or remove the axis (~sweep.axes.{ax}) and sweep {k} "
+                   f"itself: sweep.axes.{k}=[values,{val}]")
+        else:
+            fix = (f"Drop the override, or sweep that value: sweep.axes.{ax}=[values,{val}]"
+                   + ("" if ax == k else f" (or remove the axis with ~sweep.axes.{ax})"))
+        raise FpjaxInputError(f"{k}={val} sets a knob that this study sweeps (sweep.axes.{ax}): "
+                              f"the axis would replace it. {fix}")
 
 
 def build_spec(cfg: DictConfig):

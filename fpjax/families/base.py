@@ -236,6 +236,21 @@ class Family:
                 f"controller.disturbance={obs}: set controller.disturbance=sanz" if obs else
                 f"controller {name} has no disturbance observer, so its gain rule is never "
                 f"read: choose one of {dp}")
+        if self.estimators:  # an estimator's gain that the chosen one does not read
+            from fpjax.estimator import USES
+
+            est = str(dict(structure or {}).get("estimator.name", "none"))
+            reads = USES.get(est, ())
+            for k in values:
+                leaf = k[len("estimator."):]
+                if (not k.startswith("estimator.") or k not in self.table or leaf in reads
+                        or self.table[k].structural
+                        or set_only and is_default(self.table[k], values[k])):
+                    continue
+                out[k] = (f"estimator {est} does not read it (it reads "
+                          f"{', '.join('estimator.' + r for r in reads)})" if reads else
+                          "no online delay estimator runs (estimator=none), so no estimator "
+                          "gain is read: choose one, e.g. estimator=gradient")
         for rate, (sets, what) in dict(self.rule_knobs).items():
             if (rate in values and rate in self.table
                     and not (set_only and is_default(self.table[rate], values[rate]))

@@ -101,7 +101,8 @@ TABLE = KnobTable(family="scalar", knobs=(
          group="delay", place="delay.walk_bound"),
     # -- an online delay estimator (estimator=<kind>) --------------------------------------
     *(Knob(f"estimator.{k}", float(v), unit=_EST_UNITS.get(k, ""), label=_EST_LABELS[k],
-           group="estimator", place=f"estimator.{k}") for k, v in EST_DEFAULTS.items()),
+           group="estimator", place=f"estimator.{k}", activates=True)
+      for k, v in EST_DEFAULTS.items()),
     # -- run settings that are leaves ------------------------------------------------------
     Knob("sim.bound", 1.0e4, label="divergence bound on |x|", lo=0.0, open_lo=True,
          place="bound"),

@@ -288,6 +288,14 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
         raise FpjaxInputError(f"{n['T']}={st['T']:g} at dt={dt:g} is {st['T'] / dt:.3g} steps, "
                               f"more than a run can count (2^31 - 1): shorten {n['T']} or "
                               "raise dt")
+    for a in ax_names:  # a derived axis sets its knob from another: a value given for it
+        tgt = sw.DERIVED.get(a, ("",))[0]  # would be replaced in silence
+        if tgt and tgt in (spec.values or {}):
+            src = sw.DERIVED[a][1]
+            raise FpjaxInputError(
+                f"{tgt}={spec.values[tgt]} is replaced by the axis {a} of {n['axes']} ({tgt} "
+                f"= ratio × {src} in each scenario): leave {tgt} unset, or sweep {tgt} itself "
+                "instead of the ratio")
     try:
         base = fam.complete(dict(spec.values or {}), structure)
     except KeyError as err:
