@@ -247,8 +247,10 @@ class Family:
                         or self.table[k].structural
                         or set_only and is_default(self.table[k], values[k])):
                     continue
+                owners = [e for e, r in USES.items() if leaf in r]
                 out[k] = (f"estimator {est} does not read it (it reads "
-                          f"{', '.join('estimator.' + r for r in reads)})" if reads else
+                          f"{', '.join('estimator.' + r for r in reads)}): choose one that "
+                          f"does ({', '.join('estimator=' + o for o in owners)})" if reads else
                           "no online delay estimator runs (estimator=none), so no estimator "
                           "gain is read: choose one, e.g. estimator=gradient")
         for rate, (sets, what) in dict(self.rule_knobs).items():
