@@ -38,6 +38,8 @@ SIM = [
     (['dtype=float16'], 'dtype'),
     (['plots=maybe'], 'plots'),
     (['compare=[lechappe,foo]'], "unknown controller 'foo'"),
+    (['compare=[lechappe,lechappe]'], "the compared schemes ['lechappe', 'lechappe'] name ['lechappe'] twice"),
+    (['experiment=paper_dcmotor_sine', 'variants=[{label: a, controller: {p0: 1}}, {label: a, controller: {p0: 2}}]'], "label(s) ['a'] used twice"),
     (['compare=[]'], 'compare'),
     (['compare=lechappe'], 'compare'),
     (['variants=[{foo:1}]'], 'variants entries need a label'),

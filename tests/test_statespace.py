@@ -223,6 +223,17 @@ def test_bad_input_is_refused_before_compiling_with_the_setting_named(change, wo
         SS.make("lechappe", vals, h_max=0.2)
 
 
+def test_a_relative_error_of_a_zero_entry_is_refused_as_having_no_effect():
+    fam = families.get("statespace").for_plant([[0.0, 1.0], [0.0, -59.2]], [[0.0], [2121.8]],
+                                                [[1.0, 0.0]])
+    base = {"plant.h": 0.05, "reference.levels": [0.0, 1.0], "reference.times": [0.5]}
+    fam.make("lechappe", {**base, "plant.dA_rel.1.1": 0.3}, h_max=0.2)  # a nonzero entry
+    for k, fix in (("plant.dA_rel.0.0", "plant.dA.0.0"), ("plant.dB_rel.0.0", "plant.dB.0.0")):
+        with pytest.raises(FpjaxInputError, match=rf"{k}=0.5 has no effect: the nominal .* is "
+                                                  rf"0.*use {fix} for an absolute error"):
+            fam.make("lechappe", {**base, k: 0.5}, h_max=0.2)
+
+
 def test_rank_deficient_b_is_refused_with_the_setting_named():
     vals = {"plant.A": [[0.0, 1.0], [-1.0, -1.0]], "plant.B": [[1.0, 2.0], [2.0, 4.0]],
             "plant.h": 0.1, "controller.kp": [[1.0, 0.0], [0.0, 1.0]],

@@ -57,6 +57,12 @@ def test_grid_specs_values():
     ({"reference": {"levels": {"5": {"values": [1.0]}}}}, ["reference.levels", "0..2"]),
     ({"plant": {"h": {"values": []}}}, ["empty"]),
     ({"plant": {"h": {"linspace": [0.2, 1.0, 0]}}}, ["empty grid"]),
+    ({"plant": {"h": {"linspace": [0.2, 1.0, 2.5]}}}, ["whole number of points", "got 2.5"]),
+    ({"plant": {"h": {"linspace": [0.5, 0.5, 4]}}}, ["4 copies of 0.5", "lo != hi"]),
+    ({"plant": {"h": {"values": [0.5, 0.7, 0.5]}}}, ["repeats [0.5]", "each value once"]),
+    ({"plant": {"da_rel": {"truncnormal": [0.0, 0.1, 5.0, 6.0]}}},
+     ["50 standard deviations from the mean", "within 6 std"]),
+    ({"plant": {"da_rel": {"truncnormal": [0.0, 1.0, -11.0, -10.0]}}}, ["10 standard dev"]),
     ({"plant": {"h": {"linspace": [0.2, 1.0]}}}, ["[lo, hi, n]"]),
     ({"controller": {"kp": {"logspace": [0.0, 1.0, 3]}}}, ["lo, hi > 0"]),
     ({"plant": {"h": {"uniform": [1.0, 0.5]}}}, ["lo < hi"]),
@@ -75,6 +81,18 @@ def test_bad_specs_name_the_axis(tree, words):
         axes(tree)
     for w in words:
         assert w in str(err.value)
+
+
+def test_truncnormal_draws_within_the_window_of_six_std_keep_their_distribution():
+    """The exact median of a standard normal truncated to [a, a + 1] is a + ln 2 / a to
+    O(1/a^3): the draws at the edge of what is allowed still follow it (far beyond they
+    collapsed onto one bound)."""
+    from fpjax.studies.sweep.axes import sample_axis
+
+    (ax,) = axes({"plant": {"da_rel": {"truncnormal": [0.0, 1.0, 6.0, 7.0]}}})
+    v = np.asarray(sample_axis(ax, 0, np.arange(4000)))
+    assert np.unique(v).size == 4000 and 6.0 <= v.min() and v.max() <= 7.0
+    assert abs(np.median(v) - (6.0 + np.log(2) / 6.0)) < 0.01
 
 
 def test_mc_requires_samples():

@@ -469,6 +469,18 @@ class StateSpaceFamily(Family):
             if k.kind == "float" and len(shape) > 0:
                 raise self.error(f"{k.name} needs 1 number for this plant, got "
                                  f"{_show_value(values[k.name])}{where}")
+        for rel, nom, err in (("plant.dA_rel", "plant.A", "plant.dA"),
+                              ("plant.dB_rel", "plant.B", "plant.dB")):
+            for k in values:  # a relative error of a zero entry is no error at all
+                if not k.startswith(rel + ".") or f"{nom}.{k[len(rel) + 1:]}" not in values:
+                    continue
+                idx = k[len(rel) + 1:]
+                v, a = np.asarray(values[k], float), np.asarray(values[f"{nom}.{idx}"], float)
+                if np.any((v != 0) & (a == 0)):
+                    raise self.error(
+                        f"{k}={_show_value(values[k])}{where} has no effect: the nominal "
+                        f"{nom}.{idx} is 0, and a relative error of 0 is 0: use {err}.{idx} "
+                        "for an absolute error")
         n, m, p, has_C = fam.dims
         keys = ["reference.levels"] if p == 1 else [f"reference.levels.{i}" for i in range(p)]
         lens = set()

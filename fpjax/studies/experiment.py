@@ -133,6 +133,10 @@ def scheme_list(spec: ExperimentSpec, names: Mapping | None = None, log=_note) -
             or not all(isinstance(s, str) for s in sch)):
         raise FpjaxInputError(f"{n['schemes']}={sch!r} must be a scheme name or a non-empty "
                               "list of them, e.g. [lechappe,du,proposed]")
+    twice = sorted({s for s in sch if list(sch).count(s) > 1})
+    if twice:
+        raise FpjaxInputError(f"the compared schemes {list(sch)} name {twice} twice (the same "
+                              f"run, two lines): give each scheme once in {n['schemes']}")
     return [str(s) for s in sch]
 
 
@@ -146,6 +150,11 @@ def _variants(spec: ExperimentSpec, n) -> list:
         if extra:
             raise FpjaxInputError(f"variant {v['label']!r}: unknown key(s) {extra}; a variant "
                                   "sets label, schemes, values, structure")
+    labels = [v["label"] for v in var]
+    twice = sorted({lb for lb in labels if labels.count(lb) > 1})
+    if twice:
+        raise FpjaxInputError(f"{n['variants']}: label(s) {twice} used twice (their runs could "
+                              "not be told apart): give each variant its own label")
     return var
 
 

@@ -100,12 +100,20 @@ def _floats(name: str, kind: str, args, n: int | None, what: str) -> tuple:
     return out
 
 
-def _count(name: str, kind: str, n: float) -> int:
+def _count(name: str, kind: str, n: float, lo: float, hi: float) -> int:
     if n != int(n) or n < 1:
         raise FpjaxInputError(
             f"sweep axis {name}: {kind} needs a whole number of points >= 1 as its third entry, "
-            f"got {n:g} (an empty grid has no scenarios)")
+            f"got {n:g}" + (" (an empty grid has no scenarios)" if n < 1 else ""))
+    if n > 1 and lo == hi:
+        raise FpjaxInputError(f"sweep axis {name}: {kind} [{lo:g}, {hi:g}, {int(n)}] gives "
+                              f"{int(n)} copies of {lo:g}: give lo != hi, or one point")
     return int(n)
+
+
+#: a truncated normal's window may lie at most this many standard deviations beyond its
+#: mean: further out the draws lose their precision (all of them on one bound at 10)
+TRUNCNORMAL_MAX_SD = 6.0
 
 
 def parse_axis(name: str, spec: Mapping) -> Axis:
@@ -122,10 +130,15 @@ def parse_axis(name: str, spec: Mapping) -> Axis:
         if not vals:
             raise FpjaxInputError(f"sweep axis {name}: values is an empty list (an empty grid "
                                   "has no scenarios): give at least one value")
+        twice = sorted({v for v in vals if vals.count(v) > 1})
+        if twice:
+            raise FpjaxInputError(f"sweep axis {name}: values repeats {twice} (the same "
+                                  "scenarios twice, counted as two grid points): give each "
+                                  "value once")
         return Axis(name, kind, vals, np.asarray(vals, float))
     if kind in ("linspace", "logspace"):
         lo, hi, n = _floats(name, kind, raw, 3, "[lo, hi, n]")
-        n = _count(name, kind, n)
+        n = _count(name, kind, n, lo, hi)
         if kind == "logspace":
             if lo <= 0 or hi <= 0:
                 raise FpjaxInputError(f"sweep axis {name}: logspace [lo, hi, n] spaces values "
@@ -156,6 +169,13 @@ def parse_axis(name: str, spec: Mapping) -> Axis:
     if not sd > 0 or not lo < hi:
         raise FpjaxInputError(f"sweep axis {name}: truncnormal [mean, std, lo, hi] needs std > 0 "
                               f"and lo < hi, got {[mu, sd, lo, hi]}")
+    far = max((lo - mu) / sd, (mu - hi) / sd)  # > 0: the whole window in one tail
+    if far > TRUNCNORMAL_MAX_SD:
+        raise FpjaxInputError(
+            f"sweep axis {name}: truncnormal {[mu, sd, lo, hi]}'s window lies {far:.3g} standard "
+            f"deviations from the mean, where draws lose their precision (beyond "
+            f"{TRUNCNORMAL_MAX_SD:g}): give a window within {TRUNCNORMAL_MAX_SD:g} std of the "
+            "mean, or a uniform axis over it")
     return Axis(name, kind, (mu, sd, lo, hi), None)
 
 
