@@ -103,8 +103,10 @@ class Knob:
         where it came from and the fix (``fix``: instead of the knob's own, e.g. for a value
         that came from a sweep axis or a range rather than from one setting)."""
         hint = self._hint() if fix is None else fix
+        shown = (repr(str(value)) if isinstance(value, (str, np.str_)) and self.kind != "choice"
+                 else _show(value))
         head = (f"{self.name} {what}, got {_show(value)!r}{where}" if typed
-                else f"{self.name}={_show(value)}{where} {what}")
+                else f"{self.name}={shown}{where} {what}")  # a string in quotes: '1.0'
         return FpjaxInputError(head + (f": set {hint}" if hint and hint.startswith("e.g.")
                                        else (f": {hint}" if hint else "")))
 
@@ -163,7 +165,7 @@ class Knob:
         """Range and finiteness of a batch column (or a scalar) of this knob (``fix``: the
         fix a refusal names, instead of the knob's own)."""
         a = np.asarray(arr)
-        if self.kind in ("float", "vector", "int", "seed") and a.dtype.kind not in "biuf":
+        if self.kind in ("float", "vector", "int", "seed") and a.dtype.kind not in "iuf":
             raise self.error(arr, "must be a number" + (" or a list of numbers"
                                                          if self.kind == "vector" else ""),
                              where, fix=fix)
@@ -324,7 +326,8 @@ class KnobTable:
         values belongs to a batch, not to one scenario)."""
         for name, v in values.items():
             k = self._by_name.get(name)
-            if k is not None and k.kind in ("float", "int", "seed", "bool") and np.size(v) > 1:
+            if (k is not None and k.kind in ("float", "int", "seed", "bool")
+                    and (np.size(v) > 1 or np.ndim(v) > 1)):
                 raise FpjaxInputError(
                     f"{name}={_show(v)}{where}: one scenario takes one number for {name}: for "
                     "several values build a batch (the family's make_batch with columns) or "

@@ -1,4 +1,5 @@
 """Plant families: the registry, the knob tables and what derives from them."""
+import re
 import subprocess
 import sys
 
@@ -169,3 +170,14 @@ def test_a_step_or_buffer_that_is_none_is_refused_by_name():
             fam.make("proposed", base, **kw)
     with pytest.raises(ValueError, match=r"dt=0.0 must be a finite number of seconds > 0"):
         fpjax.closed_loop("lechappe", n=1, m=1, dt=0.0, capacity=10)
+
+
+def test_one_scenario_refuses_a_flag_a_nested_list_and_names_a_string_as_one():
+    fam = families.get("scalar")
+    V = {"plant.a": -1 / 1.1, "plant.b": 894 / 1.1, "plant.h": 1.0, "disturbance.d": 5.0,
+         "reference.levels": [700.0]}
+    for v, words in ((True, "plant.h=True must be a number"),
+                     ([[1.0]], "plant.h=[[1]]: one scenario takes one number"),
+                     ("1.0", "plant.h='1.0' must be a number")):
+        with pytest.raises(FpjaxInputError, match=re.escape(words)):
+            fam.make("lechappe", {**V, "plant.h": v})
