@@ -168,6 +168,11 @@ def test_load_refuses_an_unfinished_study(tmp_path):
         load(tmp_path / "results.csv")
     with pytest.raises(FpjaxInputError, match="as_="):
         load(tmp_path, as_="excel")
+    (tmp_path / "mr" / "controller=pi").mkdir(parents=True)  # a multirun's directory
+    (tmp_path / "mr" / "controller=pi" / "manifest.json").write_text("{}")
+    with pytest.raises(FpjaxInputError, match=r"holds no sweep .*; it holds 1 study below it "
+                                              r"\(controller=pi\): load each one's own"):
+        load(tmp_path / "mr")
 
 
 def _imports():

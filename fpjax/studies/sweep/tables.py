@@ -174,6 +174,12 @@ def load(out, as_: str = "pandas"):
         raise FpjaxInputError(f"load({str(out)!r}): a file, not a study's directory: give the "
                               f"directory that holds it ({str(out.parent)!r})")
     state, why = status(out)
+    if state == "none":  # a multirun's directory: its jobs' studies lie below it
+        below = sorted(str(m.parent.relative_to(out)) for m in out.rglob("manifest.json"))
+        if below:
+            why += (f"; it holds {len(below)} stud{'y' if len(below) == 1 else 'ies'} below it "
+                    f"({', '.join(below[:3])}{', ...' if len(below) > 3 else ''}): load each "
+                    "one's own directory")
     if state != "complete":
         raise FpjaxInputError(f"load({str(out)!r}): {why}")
     table = read_table(out)
