@@ -24,7 +24,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from fpjax.validate import FpjaxInputError, whole_number  # noqa: F401  (re-exported)
+from fpjax.validate import FpjaxInputError, UnknownSetting, whole_number  # noqa: F401  (re-exported)
 
 KINDS = ("float", "int", "bool", "vector", "choice", "seed")
 
@@ -287,13 +287,13 @@ class KnobTable:
         groups = set(groups)
         unknown = self.unknown(values)
         if unknown:
-            raise KeyError(unknown_message(unknown, list(self.numeric), what))
+            raise UnknownSetting(unknown_message(unknown, list(self.numeric), what))
         self.check_groups(values, groups)
         out = self.defaults(groups)
         out.update(values)
         for k in self.knobs:
             if not k.structural and k.default is REQUIRED and k.name not in out:
-                raise KeyError(f"{what} needs {k.name!r}")
+                raise UnknownSetting(f"{what} needs {k.name!r}")
             if k.group and k.group not in groups:
                 out.pop(k.name, None)
         return out

@@ -20,6 +20,13 @@ class FpjaxInputError(ValueError):
     """Bad input: the message names the setting and the fix."""
 
 
+class UnknownSetting(FpjaxInputError, KeyError):
+    """A setting no knob table knows (or a needed one missing): an :class:`FpjaxInputError`
+    that is also a ``KeyError`` (a lookup that failed), its message printed as written."""
+
+    __str__ = BaseException.__str__
+
+
 def whole_number(value):
     """An integer, or None (``2.5``, ``True``, ``"abc"``, ``nan`` are not)."""
     if isinstance(value, (bool, np.bool_)):

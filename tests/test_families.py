@@ -181,3 +181,11 @@ def test_one_scenario_refuses_a_flag_a_nested_list_and_names_a_string_as_one():
                      ("1.0", "plant.h='1.0' must be a number")):
         with pytest.raises(FpjaxInputError, match=re.escape(words)):
             fam.make("lechappe", {**V, "plant.h": v})
+
+
+def test_an_unknown_setting_is_an_input_error_and_a_key_error():
+    fam = families.get("scalar")
+    for exc in (FpjaxInputError, KeyError):
+        with pytest.raises(exc, match=r"^unknown scalar scenario setting\(s\) \['plant.hh'\] "
+                                      r"\(plant.hh: did you mean plant.h"):
+            fam.make("lechappe", {"plant.hh": 1.0})

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fpjax.knobs import Knob, KnobTable, unknown_message
-from fpjax.validate import FpjaxInputError, capacity_for, check_positive
+from fpjax.validate import FpjaxInputError, UnknownSetting, capacity_for, check_positive
 
 
 def common_structure() -> tuple:
@@ -505,7 +505,7 @@ class WithSchemeKnobs(Family):
         rest, own = self._split(values)
         unknown = self.base.table.unknown(rest)
         if unknown:  # (the message lists the scheme's own knobs beside the family's)
-            raise KeyError(unknown_message(
+            raise UnknownSetting(unknown_message(
                 unknown, list(self.base.table.numeric) + list(self.own.numeric),
                 f"{self.base.name} scenario (scheme {self.scheme_obj.name})"))
         out = self.base.complete(rest, structure)

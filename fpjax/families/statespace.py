@@ -76,7 +76,7 @@ from fpjax.observer import LEVANT_LAMBDA, ObserverParams
 from fpjax.plant import PlantParams
 from fpjax.predictor import ModelParams
 from fpjax.reference import RefParams
-from fpjax.validate import FpjaxInputError
+from fpjax.validate import FpjaxInputError, UnknownSetting
 
 # the config arrays a bound table is shaped by, and the shape each must have
 ARRAYS = ("plant.A", "plant.B", "plant.C", "plant.dA", "plant.dA_rel", "plant.dB",
@@ -426,7 +426,7 @@ class StateSpaceFamily(Family):
         vals = fam.expand(values)
         unknown = fam.table.unknown(vals)
         if unknown:
-            raise KeyError(_unknown_message(fam, unknown))
+            raise UnknownSetting(_unknown_message(fam, unknown))
         out = fam.table.complete(vals, fam.groups(fam.structure(structure)),
                                  what="statespace scenario")
         for name in ("controller.kp", "controller.ki"):

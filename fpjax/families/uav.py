@@ -29,6 +29,7 @@ from fpjax.loops.uav import (AXES, G, N_STATE, OUTPUT_NAMES, UAVGains, UAVParams
                              UAVRef, hover_input, uav_loop)
 from fpjax.nonlinear import NLPlantParams
 from fpjax.observer import DISTURBANCE_METHODS, GAIN_RULES, LEVANT_LAMBDA, ObserverParams
+from fpjax.validate import UnknownSetting
 
 TABLE = KnobTable(family="uav", knobs=(
     Knob('plant.h', 1.0, unit='s', label='true delay h', lo=0.0, place="UAVParams"),
@@ -90,7 +91,7 @@ def complete(values) -> dict:
     """Fill defaults and check names: unknown knobs are an error that lists the known ones."""
     unknown = sorted(set(values) - set(KNOBS))
     if unknown:
-        raise KeyError(f"unknown UAV scenario setting(s) {unknown}; known settings: {list(KNOBS)}")
+        raise UnknownSetting(f"unknown UAV scenario setting(s) {unknown}; known settings: {list(KNOBS)}")
     out = dict(DEFAULTS)
     out.update(values)
     return out
