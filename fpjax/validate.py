@@ -330,7 +330,9 @@ def check_estimator(ep, h_model, *, dt: float, capacity: int, h_max_key: str = "
     for key, ok, msg in EST_RULES:
         v = get(key)
         if not np.all(ok(v, dt)):
-            raise FpjaxInputError(f"estimator.{key} = {v.ravel()[:4]}{where} {msg}")
+            bad = v.ravel()[~np.ravel(np.broadcast_to(ok(v, dt), v.shape))]
+            shown = f"{bad[0]:g}" + (f" (and {bad.size - 1} more)" if bad.size > 1 else "")
+            raise FpjaxInputError(f"estimator.{key}={shown}{where} {msg}")
     h_cap = (capacity - 2) * dt
     lo, hi = get("h_min"), get("h_max")
     if np.any(hi <= lo):

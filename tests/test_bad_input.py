@@ -87,7 +87,7 @@ SIM = [
     (['sim.stability=true', 'T=5'], 'T=5 is too short to measure the growth rate'),
     (['estimator=gradient', 'estimator.gamma=-1'], 'estimator.gamma'),
     (['estimator=gradient', 'estimator.l=1e6'], 'estimator.l'),
-    (['estimator=timestamp', 'estimator.lag=-1'], 'estimator.lag'),
+    (['estimator=timestamp', 'estimator.lag=-1'], 'estimator.lag=-1 must be >= 0'),  # a number
     (['estimator=gradient', 'estimator.h_min=3'], 'estimator.h_max (2) must be > estimator.h_min (3)'),
     (['plant.delay.varying=maybe'], 'plant.delay.varying'),
     (['plant.delay.varying=true', 'plant.delay.period=0'], 'plant.delay.period'),

@@ -145,9 +145,9 @@ def test_gains_reach_the_estimate(bank):
 @pytest.mark.parametrize("over,match", [
     ({"estimator.h_min": -0.1}, "estimator.h_min"),
     ({"estimator.h_max": 1.5}, "estimator.h_max"),
-    ({"estimator.lam": 0.0}, r"estimator.lam .* \(0, 1\]"),
-    ({"estimator.lam": 1.01}, r"estimator.lam .* \(0, 1\]"),
-    ({"estimator.mu": -0.5}, r"estimator.mu .* \(0, 1\]"),
+    ({"estimator.lam": 0.0}, r"estimator.lam=\S+ .* \(0, 1\]"),
+    ({"estimator.lam": 1.01}, r"estimator.lam=\S+ .* \(0, 1\]"),
+    ({"estimator.mu": -0.5}, r"estimator.mu=\S+ .* \(0, 1\]"),
     ({"estimator.ridge": 0.0}, "estimator.ridge"),
     ({"estimator.h_min": 0.3, "estimator.h_max": 0.9}, "estimator.candidates"),
 ])

@@ -94,7 +94,7 @@ def test_no_recompilation_across_estimator_gains(servo):
 
 
 @pytest.mark.parametrize("over,structure,match", [
-    ({"estimator.lam": 0.0}, {}, r"estimator.lam .* \(0, 1\]"),
+    ({"estimator.lam": 0.0}, {}, r"estimator.lam=\S+ .* \(0, 1\]"),
     ({"estimator.h_max": 0.5}, {}, "estimator.h_max"),
     ({"estimator.h_min": 0.02, "estimator.h_max": 0.1}, {}, "estimator.candidates"),
     ({"controller.h": 0.2}, {}, "controller.h"),
