@@ -292,7 +292,11 @@ def _run(system, params, T: float, *, record_every: int = 0, checkpoint_every: i
     disc = pooled_expm(system.discretise)(params)
     state0 = system.init(disc)
     dtype = params.plant.x0.dtype
-    t_tail = (1.0 - params.tail_fraction) * steps * dt
+    # the tail: the steps from (1 - tail_fraction) of the horizon on, with half a step of
+    # margin, so that which step starts it does not hang on how the product is rounded (XLA
+    # folds steps * dt into one constant under jit, an eager call multiplies in order: one
+    # step more or less in the tail between the two)
+    t_tail = ((1.0 - params.tail_fraction) * steps - 0.5) * dt
     bound = params.bound
     # the metrics' output: the state itself, or what the system tracks (the UAV's position)
     track = getattr(system, "track", None) or (lambda x: x)

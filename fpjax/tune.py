@@ -111,6 +111,11 @@ def check_specs(specs: Sequence[ParamSpec], sampled: Sequence[str] = (),
             if s.low is None or s.high is None or not float(s.low) < v < float(s.high):
                 raise FpjaxInputError(f"tune.params.{s.knob}: transform sigmoid needs low < init "
                                       f"< high, got low={s.low}, init={v}, high={s.high}")
+        elif s.low is not None or s.high is not None:  # they would bound nothing
+            raise FpjaxInputError(
+                f"tune.params.{s.knob}: low/high bound the value only with transform sigmoid "
+                f"(transform {s.transform} leaves them unused): use transform sigmoid with low "
+                "< init < high, or drop low and high")
 
 
 def to_value(spec: ParamSpec, z):

@@ -106,6 +106,17 @@ def test_small_tuning_run_same_from_python_and_from_the_cli(tmp_path):
     assert summ == met[1]["after"] and per["cost"].shape == (2,)
 
 
+def test_the_end_objective_is_on_the_first_steps_scenarios(tmp_path):
+    """With fresh draws per step, "objective on the first batch A -> B" compares the same
+    scenarios: a step too small to move the gains ends where it began (it was another batch:
+    20 % apart with nothing changed)."""
+    res = st.run_tune(_small(steps=1, optimizer=st.OptimizerSpec(learning_rate=1e-12),
+                             ranges={"plant.h": (0.5, 1.5), "plant.db_rel": (-0.3, 0.3)}),
+                      tmp_path, log=None)
+    h = res["history"]
+    np.testing.assert_allclose(h["objective_first_batch_end"], h["loss"][0], rtol=1e-6)
+
+
 def test_objective_same_from_python_and_from_the_cli(tmp_path):
     """mode=evaluate (the Optuna task function) and objective() of the hand-written spec: the
     same number from one compiled objective (cached across calls)."""
@@ -278,6 +289,8 @@ BAD = [
     (["+tune.params.controller.lam={}", "controller.kp=0.001", "controller.ki=0.001"],
      r"controller\.lam only sets the PI gains by the double-pole rule"),
     (["tune.params.controller.kp.transform=exp"], r"tune\.params\.controller\.kp\.transform="),
+    (["~tune.params.controller.kp", "+tune.params.controller.kp={transform:identity,low:0.001,"
+      "high:0.002}"], r"controller\.kp: low/high bound the value only with transform sigmoid"),
 ]
 
 

@@ -844,8 +844,10 @@ def run_tune(spec: TuneSpec, out_dir, *, names: Mapping | None = None,
         z, hist = tu.run(tn, data, key, steps, fresh=st["fresh"], log_every=st["log_every"],
                          t0=t_train)
     wall = time.perf_counter() - t0
-    # Training objective at the end on the step-0 scenarios (CRN), comparable to hist[0].
-    obj_end = float(tn.loss(z, key, data)[0])
+    # Training objective at the end on the step-0 scenarios, comparable to hist[0] (drawn with
+    # fold_in(key, 0) where every step draws fresh ones: with the bare key it was another batch)
+    k0 = jax.random.fold_in(key, 0) if st["fresh"] else key
+    obj_end = float(tn.loss(z, k0, data)[0])
     final = tn.values(z)
     log(f"[tune] done in {wall:.1f} s; objective on the first batch {hist['loss'][0]:.5g} -> "
         f"{obj_end:.5g}; " + ", ".join(f"{k}: {initial[k]:.5g} -> {v:.5g}"
