@@ -320,6 +320,13 @@ def run_in_chunks(fn, batch, chunk: int, on_chunk=None, start_chunk: int = 0):
     if c is None or c < 1:
         raise ValueError(f"chunk={chunk!r} must be a whole number >= 1 (scenarios per call)")
     S = batch_size(batch)
+    paths = jax.tree_util.tree_flatten_with_path(batch)[0]
+    odd = [(jax.tree_util.keystr(k), np.shape(v)[:1]) for k, v in paths
+           if np.ndim(v) == 0 or np.shape(v)[0] != S]
+    if odd:  # a chunk's rows would be taken past its end (repeated: silently wrong)
+        raise ValueError(f"batch: every leaf needs the batch's {S} rows on its leading axis; "
+                         + ", ".join(f"{k} has {'none' if not n else n[0]}" for k, n in odd[:4])
+                         + ": give every leaf one row per scenario")
     chunk = min(c, S)
     results = []
     for i, lo in enumerate(range(0, S, chunk)):

@@ -266,11 +266,20 @@ def _check_profile_range(lo, hi, h_cap, h_max_key, where=""):
 
 
 def check_profile_settings(ramp_start=0.0, ramp_end=0.0, walk=0.0, walk_bound=0.0,
-                           where: str = "") -> None:
+                           where: str = "", rate=0.0) -> None:
     """The delay profile's settings that would otherwise be ignored without a word (values or
-    batch columns): a ramp that ends before it starts (no ramp at all), a random walk held at
-    0 by a zero bound."""
+    batch columns): a ramp that ends before it starts (no ramp at all), a rate with no time to
+    ramp in, a random walk held at 0 by a zero bound."""
     rs, re_ = np.asarray(ramp_start, float), np.asarray(ramp_end, float)
+    idle = (np.asarray(rate, float) != 0) & (re_ == rs)
+    if np.any(idle):
+        i = np.flatnonzero(np.broadcast_to(idle, np.broadcast(rate, rs, re_).shape).ravel())[0]
+        raise FpjaxInputError(
+            f"plant.delay.rate={float(np.broadcast_to(rate, idle.shape).ravel()[i]):g} with "
+            f"plant.delay.ramp_start = plant.delay.ramp_end = "
+            f"{float(np.broadcast_to(rs, idle.shape).ravel()[i]):g}{where} never ramps: set "
+            "plant.delay.ramp_end > plant.delay.ramp_start (the ramp rises at plant.delay.rate "
+            "between them), or leave plant.delay.rate at 0")
     bad = re_ < rs
     if np.any(bad):
         i = np.flatnonzero(np.broadcast_to(bad, np.broadcast(rs, re_).shape).ravel())[0]
@@ -408,7 +417,7 @@ def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
                                 opt(dp.ramp_start), opt(dp.ramp_end), opt(dp.walk_bound))
         _check_profile_range(lo, hi, h_cap, names["h_max"])
         check_profile_settings(opt(dp.ramp_start), opt(dp.ramp_end), opt(dp.walk),
-                               opt(dp.walk_bound))
+                               opt(dp.walk_bound), rate=opt(dp.rate))
         if np.any(np.asarray(dp.period) <= 0):
             raise FpjaxInputError("delay profile period must be > 0")
         At = np.asarray(pp.A) + np.asarray(pp.dA)
@@ -472,7 +481,8 @@ def check_scalar_values(values: dict, *, dt: float, capacity: int, where: str = 
                 np.asarray(g("walk_bound"), float) < 0):
             raise FpjaxInputError(f"plant.delay.walk and plant.delay.walk_bound must be >= 0"
                                   f"{where}")
-        check_profile_settings(g("ramp_start"), g("ramp_end"), g("walk"), g("walk_bound"), where)
+        check_profile_settings(g("ramp_start"), g("ramp_end"), g("walk"), g("walk_bound"), where,
+                               rate=g("rate"))
         if np.any(np.asarray(values["plant.delay.period"], float) <= 0):
             raise FpjaxInputError("plant.delay.period must be > 0 (seconds)")
     if "estimator.gamma" in values:

@@ -103,6 +103,7 @@ SIM = [
     (['plant.delay.levels=[1.5]', 'plant.delay.times=[5]'], 'plant.delay.levels=[1.5] has no effect without a time-varying'),
     (['plant.delay.walk=0.1', 'plant.delay.walk_bound=0.2'], 'plant.delay.walk=0.1 has no effect without'),
     (['plant.delay.varying=true', 'plant.delay.rate=0.01', 'plant.delay.ramp_start=5', 'plant.delay.ramp_end=2'], 'plant.delay.ramp_end=2 is before plant.delay.ramp_start=5'),
+    (['plant.delay.varying=true', 'plant.delay.rate=0.1'], 'plant.delay.rate=0.1 with plant.delay.ramp_start = plant.delay.ramp_end = 0 never ramps'),
     (['plant.delay.varying=true', 'plant.delay.walk=0.1'], 'plant.delay.walk=0.1 with plant.delay.walk_bound=0 holds the random walk at 0'),
     (['controller=pi', 'controller.ft.L=5'], 'controller.ft.L=5 has no effect: controller pi has no disturbance predictor'),
     (['controller=proposed', 'controller.ft.L=5'], 'controller.ft.L=5 has no effect: it is a gain of the finite-time disturbance predictor, unused with controller.disturbance=sanz'),
@@ -299,6 +300,9 @@ def test_the_batch_layer_checks_concrete_values_before_it_runs():
     for chunk in (0, -1, 2.5):
         with pytest.raises(ValueError, match=r"chunk=.* must be a whole number >= 1"):
             run_in_chunks(run, P, chunk=chunk)
+    short = P._replace(model=P.model._replace(h=P.model.h[:1]))  # one row of two
+    with pytest.raises(ValueError, match=r"every leaf needs the batch's 2 rows.*\.model\.h has 1"):
+        run_in_chunks(run, short, chunk=1)  # (its chunks would repeat the last row)
     for dev, words in ((len(jax.devices()) + 1, r"this process has \d+ device"),
                        (0, "give 1 to"), ("x", "must be a device count")):
         with pytest.raises(ValueError, match=words):

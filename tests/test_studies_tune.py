@@ -117,6 +117,13 @@ def test_the_end_objective_is_on_the_first_steps_scenarios(tmp_path):
     np.testing.assert_allclose(h["objective_first_batch_end"], h["loss"][0], rtol=1e-6)
 
 
+def test_a_training_bound_every_scenario_leaves_is_refused(tmp_path):
+    with pytest.raises(FpjaxInputError, match=r"every one of the 2 training scenarios of the "
+                                              r"first batch leaves the training bound "
+                                              r"\(train_bound=10\).*raise train_bound"):
+        st.run_tune(_small(train_bound=10.0), tmp_path, log=None)
+
+
 def test_objective_same_from_python_and_from_the_cli(tmp_path):
     """mode=evaluate (the Optuna task function) and objective() of the hand-written spec: the
     same number from one compiled objective (cached across calls)."""

@@ -837,6 +837,15 @@ def run_tune(spec: TuneSpec, out_dir, *, names: Mapping | None = None,
     step = compile_ahead(tn.step.lower(tn.init(), key, data0))
     with cancel_on_error([step, *held["cache"].values()]):
         _, (_, J0, div0) = tn.loss(tn.init().z, key, data0)
+        if np.all(np.asarray(div0)):  # the barrier alone: no gradient to follow
+            n = P["names"]
+            bound = P["train_base"]["sim.bound"]
+            raise FpjaxInputError(
+                f"every one of the {np.size(div0)} training scenarios of the first batch leaves "
+                f"the training bound ({n['train_bound']}={bound:g}) at the initial values: the "
+                f"objective would be its divergence barrier alone, with nothing to follow: "
+                f"raise {n['train_bound']} (or leave it null), or start from values that keep "
+                "some scenarios bounded")
         cap, tau = _scales(st, J0, div0)
         data = tu.Data(base_arr, _nums(P, cap, tau), P["lo"], P["hi"])
         t_train = time.perf_counter()  # the history's clock: the step's compile (or the rest
