@@ -285,6 +285,15 @@ BAD = [
     (["tune.optimizer.name=adamm"], r"tune\.optimizer\.name=adamm: optax has no optimiser"),
     (["tune.optimizer.schedule=foo"], r"tune\.optimizer\.schedule=foo"),
     (["tune.risk=worst"], r"tune\.risk=worst is unknown"),
+    (["+tune.uncertainty.ranges.controller.h=[0.8,1.2]"],
+     r"tune\.uncertainty\.ranges\.controller\.h draws the model delay, while "
+     r"tune\.uncertainty\.hhat_follows_h=true"),
+    (["tune.tau=5"], r"tune\.tau=5 has no effect with tune\.risk=cvar.*set tune\.risk=lse"),
+    (["tune.sigma_margin=1"], r"tune\.sigma_margin=1 has no effect with tune\.sigma_weight=0"),
+    (["+tune.optimizer.kwargs.foo=1"], r"tune\.optimizer\.kwargs\.foo: optax\.adam takes no "
+                                       r"argument 'foo'; its arguments: \[.*'b1'"),
+    (["tune/optimizer=sgd", "tune.optimizer.kwargs.momentum=nan"],
+     r"tune\.optimizer\.kwargs\.momentum=nan must be finite"),
     (["tune.seed=-1"], r"tune\.seed=-1 must be a whole number >= 0"),
     (["tune.scenario_chunk=3"], r"tune\.scenario_chunk=3 must divide tune\.batch=128"),
     (["sim.block=2.5"], r"sim\.block=2\.5 must be a whole number >= 0 or auto"),

@@ -258,6 +258,14 @@ def check_settings(spec: TuneSpec, names: Mapping | None = None) -> dict:
                              why=" (1/s)", eg=0)
     s["train_bound"] = _num(n, "train_bound", spec.train_bound, lo=0.0, open_lo=True,
                             none=True, eg=1e100)
+    if s["tau"] is not None and s["risk"] != "lse":  # read by the log-sum-exp risk alone
+        raise FpjaxInputError(f"{n['tau']}={s['tau']:g} has no effect with {n['risk']}="
+                              f"{s['risk']} (it is the log-sum-exp temperature): set "
+                              f"{n['risk']}=lse, or leave {n['tau']} unset (null)")
+    if s["sigma_margin"] and not s["sigma_weight"]:
+        raise FpjaxInputError(f"{n['sigma_margin']}={s['sigma_margin']:g} has no effect with "
+                              f"{n['sigma_weight']}=0 (no stability term in the objective): "
+                              f"set {n['sigma_weight']} > 0, or leave {n['sigma_margin']} at 0")
     s["checkpoint_every"] = _int(n, "checkpoint_every", spec.checkpoint_every, 0,
                                  " (0: automatic)", eg=0)
     s["scenario_chunk"] = ch = _int(n, "scenario_chunk", spec.scenario_chunk, 0,
@@ -317,11 +325,24 @@ def _check_optimizer(opt: OptimizerSpec, n, steps) -> dict:
         raise FpjaxInputError(f"{n['optimizer.schedule']}={sched}: optax has no such schedule; "
                               "use constant or e.g. cosine_decay_schedule, exponential_decay, "
                               "warmup_cosine_decay_schedule")
-    for key in ("schedule_kwargs", "kwargs"):
+    for key, target in (("schedule_kwargs", getattr(optax, sched, None)), ("kwargs", fn)):
         v = getattr(opt, key)
         if v is not None and not isinstance(v, Mapping):
             raise FpjaxInputError(f"{n['optimizer.' + key]} must be a mapping of keyword "
                                   f"arguments, got {v!r}")
+        for k, x in dict(v or {}).items():  # before compiling: not optax's TypeError at run
+            if isinstance(x, (int, float)) and not isinstance(x, bool) and not math.isfinite(x):
+                raise FpjaxInputError(f"{n['optimizer.' + key]}.{k}={x} must be finite")
+            if not callable(target):
+                continue
+            try:
+                ps = inspect.signature(target).parameters
+            except (TypeError, ValueError):
+                continue
+            if k not in ps and not any(p.kind == p.VAR_KEYWORD for p in ps.values()):
+                known = [p for p in ps if p not in ("learning_rate", "init_value")]
+                raise FpjaxInputError(f"{n['optimizer.' + key]}.{k}: optax.{target.__name__} "
+                                      f"takes no argument {k!r}; its arguments: {known}")
     clip = _num(n, "optimizer.clip_norm", opt.clip_norm or None, lo=0.0, open_lo=True,
                 none=True, eg=1.0)
     return dict(name=name, learning_rate=lr, schedule=sched,
@@ -524,6 +545,11 @@ def prepare(spec: TuneSpec, names: Mapping | None = None) -> dict:
     family.check_values(base, structure)
     family.check_used(base, structure, [scheme], carried=tuple(spec.carried or ()))
     ranges = _ranges(spec, family, structure, n)
+    if st["hhat_follows_h"] and "controller.h" in ranges:  # two rules for one model delay
+        raise FpjaxInputError(
+            f"{n['ranges']}.controller.h draws the model delay, while {n['hhat_follows_h']}"
+            f"=true sets it to each drawn plant.h: set {n['hhat_follows_h']}=false to draw it "
+            f"on its own, or remove controller.h from {n['ranges']}")
     specs = _param_specs(spec, family, structure, base, scheme, n)
     knobs = scalar_knobs(family, structure)
     kw = {"knobs": knobs}
