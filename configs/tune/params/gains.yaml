@@ -2,5 +2,5 @@
 # transform: log (positive, default) | softplus (positive) | sigmoid (needs low < init < high)
 #            | identity. init: null = the value the config gives (PI gains: double-pole rule).
 controller:
-  kp: {transform: log, init: null}
-  ki: {transform: log, init: null}
+  kp: {transform: log, init: null, low: null, high: null}
+  ki: {transform: log, init: null, low: null, high: null}

@@ -9,4 +9,4 @@ tune:
     controller:
       kp: null
       ki: null
-      lam: {transform: log, init: null}
+      lam: {transform: log, init: null, low: null, high: null}

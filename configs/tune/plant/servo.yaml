@@ -28,7 +28,7 @@ tune:
     controller:
       kp: null          # the scalar plants' PI gains: here from λ by pole placement
       ki: null
-      lam: {transform: log, init: null}
+      lam: {transform: log, init: null, low: null, high: null}
   uncertainty:
     hhat_follows_h: false
     ranges:

@@ -17,10 +17,10 @@ tune:
     controller: null    # the scalar PI gains: not the UAV's
     plant:
       control:
-        k1p: {transform: log, init: null}
-        k1d: {transform: log, init: null}
-        k2p: {transform: log, init: null}
-        k2d: {transform: log, init: null}
+        k1p: {transform: log, init: null, low: null, high: null}
+        k1d: {transform: log, init: null, low: null, high: null}
+        k2p: {transform: log, init: null, low: null, high: null}
+        k2d: {transform: log, init: null, low: null, high: null}
   uncertainty:
     hhat_follows_h: true
     ranges:

@@ -26,7 +26,7 @@ tune:
     controller:
       kp: null
       ki: null
-      lam: {transform: log, init: null}
+      lam: {transform: log, init: null, low: null, high: null}
   uncertainty:
     hhat_follows_h: false
     ranges:
