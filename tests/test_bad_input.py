@@ -123,6 +123,8 @@ SIM = [
     (['plant=uav', 'controller=proposed', 'plant.substeps=0'], 'plant.substeps'),
     (['plant=uav', 'controller=proposed', 'plant.substeps=1.5'], 'plant.substeps'),
     (['plant=uav', 'controller=proposed', 'plant.mass_rel=-2'], 'plant.mass_rel'),
+    (['plant=uav', 'controller=proposed', 'plant.mass_rel=-1'], 'plant.mass_rel must be > -1'),
+    (['plant=uav', 'controller=proposed', 'plant.inertia_rel=-1'], 'plant.inertia_rel must be > -1'),
     (['plant=uav', 'controller=proposed', 'plant.Ixx=0'], 'plant.Ixx/Iyy/Izz must be > 0'),
     (['plant=uav', 'controller=proposed', 'controller.p0=0'], 'controller.p0'),
     (['plant=uav', 'compare=[proposed,lechappe]'],

@@ -148,6 +148,13 @@ def check_uav_params(params: UAVParams, *, dt: float, capacity: int, batched: bo
             "observer.L": "controller.ft.L", "observer.eps": "controller.ft.eps",
             "observer.lam": "controller.ft.lam", "r": "controller.r"})
 
+    # the gains 1 / (1 + rel) first: rel = -1 makes them infinite, named by the knob
+    for gain, knob, what in ((params.plant.f.thrust_gain, "plant.mass_rel", "mass"),
+                             (params.plant.f.torque_gain, "plant.inertia_rel", "I")):
+        g = np.asarray(gain)
+        if np.any(~np.isfinite(g) | (g <= 0)):
+            raise FpjaxInputError(f"{knob} must be > -1 (true {what} = (1 + {knob[6:]}) × "
+                                  "nominal)")
     flat, _ = jax.tree_util.tree_flatten_with_path(params)
     for path, leaf in flat:
         arr = np.asarray(leaf)
@@ -165,10 +172,6 @@ def check_uav_params(params: UAVParams, *, dt: float, capacity: int, batched: bo
     for name, v, what in checks:
         if np.any(np.asarray(v) <= 0):
             raise FpjaxInputError(f"{name} must be > 0 ({what}), got {np.asarray(v).min()}")
-    if np.any(np.asarray(params.plant.f.thrust_gain) <= 0):
-        raise FpjaxInputError("plant.mass_rel must be > -1 (true mass = (1 + mass_rel) m̂)")
-    if np.any(np.asarray(params.plant.f.torque_gain) <= 0):
-        raise FpjaxInputError("plant.inertia_rel must be > -1 (true I = (1 + inertia_rel) Î)")
     tf = np.asarray(params.tail_fraction)
     if np.any((tf <= 0) | (tf > 1)):
         raise FpjaxInputError(f"sim.tail_fraction must lie in (0, 1], got {tf}")
