@@ -386,7 +386,8 @@ def check_params(params, *, dt: float, capacity: int, names: dict | None = None,
             key = jax.tree_util.keystr(path)
             raise FpjaxInputError(
                 f"parameter {key} has non-finite values ({arr.ravel()[:4]}...); every numeric "
-                "setting must be a finite number: fix it in the config or on the command line.")
+                "setting must be a finite number: give the setting it comes from a finite "
+                "value")
     lead = (slice(None),) if batched else ()
     pp, model = params.plant, params.model
     A, B = np.asarray(pp.A), np.asarray(pp.B)
