@@ -264,7 +264,26 @@ def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int 
     full = isinstance(stability, str) and stability == "full"
     if not resolve_stability(system, T, stability):
         return _run(system, params, T, **kw)
-    return _run(system, params, T, growth=growth_method(system, stability), full=full, **kw)
+    growth = growth_method(system, stability)
+    if stability != "auto" and growth != "spectrum":  # a fit over the run: T must allow it
+        hs = _delays(params)
+        if hs is not None:
+            from fpjax.validate import check_horizon
+
+            check_horizon(T, hs, dt=system.dt, key="T",
+                          off="stability=False (or 'auto', which skips it)")
+    return _run(system, params, T, growth=growth, full=full, **kw)
+
+
+def _delays(params):
+    """The true and model delays of concrete params (the plant's ``h``, the model's ``h`` or
+    ``h_model``), or None under a trace or where the params hold none."""
+    leaves = [getattr(getattr(params, "plant", None), "h", None),
+              getattr(getattr(params, "model", None), "h", None),
+              getattr(params, "h_model", None)]
+    hs = [np.ravel(np.asarray(v, float)) for v in leaves
+          if v is not None and not isinstance(v, jax.core.Tracer)]
+    return np.concatenate(hs) if hs and len(hs) == sum(v is not None for v in leaves) else None
 
 
 def _twin_mode(system) -> bool:

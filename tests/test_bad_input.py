@@ -302,6 +302,12 @@ def test_the_batch_layer_checks_concrete_values_before_it_runs():
     for chunk in (0, -1, 2.5):
         with pytest.raises(ValueError, match=r"chunk=.* must be a whole number >= 1"):
             run_in_chunks(run, P, chunk=chunk)
+    lp, p1 = fpjax.families.get("scalar").make(
+        "lechappe", {"plant.a": -0.9, "plant.b": 812.7, "plant.h": 0.5,
+                     "reference.levels": [700.0]}, dt=0.01)
+    with pytest.raises(FpjaxInputError, match=r"T=2 is too short to measure the growth rate.*"
+                                              r"at least 4 s"):  # a fit needs the horizon
+        fpjax.simulate(lp, p1, 2.0, stability="trajectory")
     short = P._replace(model=P.model._replace(h=P.model.h[:1]))  # one row of two
     with pytest.raises(ValueError, match=r"every leaf needs the batch's 2 rows.*\.model\.h has 1"):
         run_in_chunks(run, short, chunk=1)  # (its chunks would repeat the last row)
