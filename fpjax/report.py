@@ -819,6 +819,11 @@ def _axes_text(job: Job) -> str:
     return "; ".join(parts) or "none"
 
 
+# the config groups whose keys name settings in a results table (a swept or followed input,
+# e.g. controller.h beside a plant.h axis), not results
+_SETTING_GROUPS = ("plant", "controller", "reference", "disturbance", "estimator", "sim")
+
+
 def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
                  metric: str | None = None, overlay: str | None = None, marks=None,
                  title: str | None = None, log=None) -> Path:
@@ -857,9 +862,23 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
     metric = resolve_metric(asked, list(jobs[0].table))
     if metric in CATEGORICAL:
         raise KeyError(categorical_message(metric))
+    inputs = {"scenario", "grid", "draw"} | {a["name"] for j in jobs for a in j.manifest["axes"]}
+    inputs |= {k for k in jobs[0].table if k.split(".", 1)[0] in _SETTING_GROUPS}  # (ĥ = h)
+    def measured(k):  # a value in some scenario of some job
+        return any(np.any(np.isfinite(np.asarray(j.table[k], float))) for j in jobs
+                   if k in j.table)
+
+    results = [k for k in jobs[0].table if k not in inputs and k not in CATEGORICAL
+               and measured(k)]
     if metric is None:
-        raise KeyError(f"metric {asked!r} not in the results; available: "
-                       f"{[k for k in jobs[0].table if k not in ('scenario', 'grid', 'draw')]}")
+        raise KeyError(f"metric={asked} is not in the results; available: {results}")
+    if metric in inputs:  # a setting the study swept, not something it measured
+        raise KeyError(f"metric={asked} is a swept setting or an index, not a result to map "
+                       f"or rank: choose one of {results}")
+    if not measured(metric):
+        raise KeyError(f"metric={asked} has no value in any scenario of "
+                       f"{'these studies' if len(jobs) > 1 else 'this study'} (e.g. a growth "
+                       f"rate where none was measured): choose one of {results}")
     overlay = overlay if overlay is not None else rep.get("overlay")
     marks = marks if marks is not None else (rep.get("marks") or [])
     k_worst = int(rep["worst"])

@@ -88,6 +88,13 @@ def test_a_job_without_the_first_jobs_grid_axis_is_left_out_of_the_lines_and_sai
     text = path.read_text()
     assert (tmp_path / "H" / "lines.png").stat().st_size > 10_000
     assert "Not in this figure (not swept along plant.h): lechappe (b)." in text
+    # what is not a result to map or rank: a swept setting, one that follows it, a metric no
+    # scenario has (no σ measured at T = 0.5 s), a name that is none
+    for metric, words in (("plant.h", "is a swept setting"), ("controller.h", "is a swept"),
+                          ("growth_rate", "has no value in any scenario"),
+                          ("nope", "is not in the results")):
+        with pytest.raises(KeyError, match=rf"metric={metric} {words}"):
+            report.build_report([tmp_path / "H" / "a"], tmp_path / "r", metric=metric)
 
 
 @pytest.mark.slow
