@@ -189,3 +189,16 @@ def test_an_unknown_setting_is_an_input_error_and_a_key_error():
         with pytest.raises(exc, match=r"^unknown scalar scenario setting\(s\) \['plant.hh'\] "
                                       r"\(plant.hh: did you mean plant.h"):
             fam.make("lechappe", {"plant.hh": 1.0})
+
+
+def test_make_batch_refuses_columns_of_other_shapes_naming_them():
+    from fpjax.families.scalar import complete
+
+    fam = families.get("scalar")
+    c = complete({"plant.a": -0.9, "plant.b": 812.7, "plant.h": np.linspace(0.2, 0.5, 10),
+                  "reference.levels": [700.0]})
+    assert np.shape(fam.make_batch(c).plant.h)[0] == 10        # scalars broadcast
+    with pytest.raises(FpjaxInputError, match=r"column plant.h has 10 rows, column plant.b 7"):
+        fam.make_batch({**c, "plant.b": np.full(7, 812.7)})
+    with pytest.raises(FpjaxInputError, match=r"column plant.h has shape \(10, 2\): a scalar"):
+        fam.make_batch({**c, "plant.h": np.ones((10, 2))})

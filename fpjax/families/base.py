@@ -378,11 +378,21 @@ class Family:
         ``(S,)`` array or a scalar (broadcast), a vector knob as ``(S, L)`` or ``(L,)``
         (broadcast); seeds as ``uint32``, every other column as ``dtype``."""
         kinds = {k.name: k.kind for k in self.table}
-        S = 1
+        S, first = 1, None
         for k, v in columns.items():
             shp = np.shape(v)
-            if len(shp) >= (2 if kinds.get(k) == "vector" else 1):
-                S = max(S, shp[0])
+            batched = 2 if kinds.get(k) == "vector" else 1
+            if len(shp) > batched:
+                raise FpjaxInputError(
+                    f"make_batch: column {k} has shape {shp}: a "
+                    + ("vector knob's column is (S, L) or (L,)" if batched == 2 else
+                       "scalar knob's column is (S,) or one number"))
+            if len(shp) == batched and shp[0] != 1:
+                if first is not None and shp[0] != S:
+                    raise FpjaxInputError(
+                        f"make_batch: column {k} has {shp[0]} rows, column {first} {S}: give "
+                        "every column the batch's rows (or one value, broadcast)")
+                S, first = shp[0], first or k
         cols = {}
         for k, v in columns.items():
             v = jnp.asarray(v, jnp.uint32 if kinds.get(k) == "seed" else dtype)
