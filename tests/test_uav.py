@@ -1,6 +1,7 @@
 """The multirotor study (seed §IV-B): model (18), predictor sums, hover, RK4 order, the
 proposed controller (19) against the [7] baseline, batches over delays, the CLI outputs."""
 import json
+import re
 import math
 
 import jax
@@ -370,3 +371,23 @@ def test_one_freeze_for_lti_and_uav_states():
         for (_, a), (_, n) in zip(leaves(freeze(old, new, jnp.asarray(False))),
                                   leaves(new)):
             np.testing.assert_array_equal(a, n)
+
+
+def test_command_line_settings_the_uav_never_reads_are_refused():
+    """The UAV's reference and disturbances are its own (plant.*), its controller reads a few
+    keys: reference=steps, disturbance=none or controller.kp=1 on it ran as if unset."""
+    from hydra import compose, initialize_config_dir
+
+    from fpjax.cli.common import check_unread_overrides, plant_kind
+    from fpjax.cli.paths import config_dir
+
+    with initialize_config_dir(config_dir=config_dir(), version_base=None):
+        cfg = compose("sim", overrides=["plant=uav", "controller=proposed"])
+    kind = plant_kind(cfg)
+    for over, words in (("reference=steps", "reference=steps has no effect on plant family uav"),
+                        ("disturbance=none", "reads no disturbance.* setting"),
+                        ("controller.kp=1", "controller.kp has no effect on plant family uav"),
+                        ("+reference.amp=3", "reference.amp has no effect")):
+        with pytest.raises(FpjaxInputError, match=re.escape(words)):
+            check_unread_overrides(kind, ["T=3", over])
+    check_unread_overrides(kind, ["controller=proposed", "controller.p0=2", "plant.h=0.5"])

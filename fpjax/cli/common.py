@@ -259,6 +259,35 @@ def check_unknown(kind: "ConfigKind", cfg: DictConfig, configured=()) -> None:
                     f"{sorted(k for k in known if k.startswith(group + '.'))}")
 
 
+#: config groups a plant family may not read at all (the UAV: its reference and disturbances
+#: are its own, under plant.*; its controller reads a few keys)
+_OPTIONAL_GROUPS = ("controller", "reference", "disturbance", "estimator")
+
+
+def check_unread_overrides(kind: "ConfigKind", overrides) -> None:
+    """Refuse a command-line setting of a group the plant family does not own
+    (``Family.config_groups``) where the family has no such setting: ``reference=steps`` or
+    ``controller.kp=1`` on the UAV ran as if unset. ``overrides``: the command line (None
+    outside a Hydra run: nothing to check)."""
+    known = set(kind.table.names) | set(META_KEYS)
+    for o in overrides or []:
+        key = str(o).partition("=")[0].lstrip("+~")
+        group = key.split(".", 1)[0]
+        if group not in _OPTIONAL_GROUPS or group in kind.family.config_groups:
+            continue
+        mine = sorted(k for k in kind.table.names if k.startswith(group + "."))
+        if key == group:  # a group's choice: reference=steps
+            if not mine:
+                raise FpjaxInputError(
+                    f"{o} has no effect on plant family {kind.name}: it reads no {group}.* "
+                    f"setting (its own are under plant.*): remove {key}=...")
+            continue
+        if key not in known and not any(k.startswith(key + ".") for k in known):
+            raise FpjaxInputError(
+                f"{key} has no effect on plant family {kind.name}, which has no such setting: "
+                f"remove it; its {group}.* settings are {mine}")
+
+
 def check_flag(cfg, key: str, default: bool = True) -> bool:
     """A true/false setting (``plots=maybe`` is refused, not read as true)."""
     val = OmegaConf.select(cfg, key, default=default)
@@ -356,6 +385,7 @@ def check_cfg(cfg: DictConfig, schemes: list[str], kind: "ConfigKind | None" = N
     if rec:  # the CLIs run per-step delay lines: no block to fit
         check_record_every(rec, T, dt)
     check_unknown(kind, cfg, schemes)
+    check_unread_overrides(kind, command_line_overrides())
     structure = kind.structure(cfg)  # types and ranges of the structural settings
     kind.family.check_structure(structure, [s for s in schemes if s in kind.schemes])
 
