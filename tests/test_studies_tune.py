@@ -288,6 +288,8 @@ BAD = [
     (["+tune.uncertainty.ranges.controller.h=[0.8,1.2]"],
      r"tune\.uncertainty\.ranges\.controller\.h draws the model delay, while "
      r"tune\.uncertainty\.hhat_follows_h=true"),
+    (["+tune.params.sim.bound={}"], r"tune\.params\.sim\.bound: sim\.bound is a run setting .* "
+                                    r"gradient in it is zero"),
     (["tune.tau=5"], r"tune\.tau=5 has no effect with tune\.risk=cvar.*set tune\.risk=lse"),
     (["tune.sigma_margin=1"], r"tune\.sigma_margin=1 has no effect with tune\.sigma_weight=0"),
     (["+tune.optimizer.kwargs.foo=1"], r"tune\.optimizer\.kwargs\.foo: optax\.adam takes no "

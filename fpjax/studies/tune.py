@@ -430,6 +430,22 @@ def _default_value(base: Mapping, knob: str) -> float:
     return tu.default_value(base, knob)
 
 
+def _flat(knob: str) -> str | None:
+    """A knob the objective is piecewise constant in (a threshold or a choice, not a gain): its
+    gradient is zero wherever it exists, so gradient descent cannot move it."""
+    from fpjax.estimator import USES
+
+    only_bank = set(USES["bank"]) - {k for e, r in USES.items() if e != "bank" for k in r}
+    if knob.startswith("sim."):
+        return (f"{knob} is a run setting (a threshold or a window of the metrics), not a "
+                "gain: the objective's gradient in it is zero; remove it from the tuned knobs")
+    if knob.startswith("estimator.") and knob[len("estimator."):] in only_bank:
+        return (f"{knob} is a setting of the bank estimator, which picks ĥ among candidate "
+                "delays: the objective is piecewise constant in it (zero gradient); remove it "
+                "from the tuned knobs")
+    return None
+
+
 def _param_specs(spec, family, structure, base, scheme, n) -> tuple:
     from fpjax import tune as tu
 
@@ -461,7 +477,7 @@ def _param_specs(spec, family, structure, base, scheme, n) -> tuple:
         if knob not in known:
             raise FpjaxInputError(f"{where}: {_not_here(family, knob)}; choose from {known}")
         why = (inert_reason(family, scheme, structure, knob)
-               or _rule_inert(family, knob, base, [k for k, _ in items]))
+               or _rule_inert(family, knob, base, [k for k, _ in items]) or _flat(knob))
         if why:
             raise FpjaxInputError(f"{where}: {why}")
         init = v.get("init")
