@@ -912,10 +912,12 @@ def run_tune(spec: TuneSpec, out_dir, *, names: Mapping | None = None,
     alpha = st["alpha"]
     summ = (tu.summarise(before, alpha), tu.summarise(after, alpha))
     ev = P["eval"]
+    outs = tuple(getattr(P["family"], "output_names", ("x",)))
     (out / "metrics_before_after.json").write_text(json.dumps(
         {"before": summ[0], "after": summ[1], "initial_values": initial, "tuned_values": final,
          "alpha": alpha, "eval": {k: ev[k] for k in ("n", "seed", "dt", "T", "chunk")},
-         "objective": {"risk": st["risk"], "cost": st["cost"]}}, indent=1))
+         "objective": {"risk": st["risk"], "cost": st["cost"]},
+         "metrics_of": outs[0], "outputs": list(outs)}, indent=1))
     with open(out / "metrics_before_after.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["metric", "before", "after"])
@@ -925,6 +927,9 @@ def run_tune(spec: TuneSpec, out_dir, *, names: Mapping | None = None,
              **{f"after_{k}": v for k, v in after.items()})
     for line in table_lines(summ):
         log(line)
+    if len(outs) > 1:  # the cost sums every output; the metric rows are the first one's
+        log(f"(rms_e_tail, rms_e1_tail, iae, ise: of {outs[0]}, the first of the outputs "
+            f"{', '.join(outs)}; the cost sums over all of them)")
     name = st["name"]
     (out / "tuned").mkdir(exist_ok=True)
     note = (f"fpjax-tune {P['scheme']} {st['risk']}/{st['cost']}, {steps} steps x "
