@@ -1,6 +1,7 @@
 """fpjax.studies.tune: tuning from Python without Hydra, the same run as fpjax-tune, the
 varying-delay knobs in the tuning batch, the UAV family, and bad tuning input refused before
 anything compiles with the setting and the fix named."""
+import dataclasses
 import json
 import subprocess
 import sys
@@ -214,6 +215,21 @@ def test_state_space_presets_tune_the_pole_placement_rate(plant):
     assert set(spec.params) == {"controller.lam"} and set(spec.ranges) == SS_PRESETS[plant]
     P = st.prepare(spec)  # every default of the preset is a setting of this plant
     assert [s.knob for s in P["specs"]] == ["controller.lam"]
+
+
+def test_a_scheme_chosen_by_name_is_named_in_its_tuned_file():
+    """fpjax-tune plant=uav controller.name=sanz2017: the scheme has no config of its own, so
+    the tuned file selects the composed one and names the scheme (it named a config that does
+    not exist)."""
+    from fpjax.cli.tune import spec_from_cfg
+
+    spec = spec_from_cfg(_compose(UAV + ["controller.name=sanz2017",
+                                         "+tune.params.controller.p0={}"]))
+    spec = dataclasses.replace(spec, controller_config="proposed", plant_config="uav")
+    P = st.prepare(spec)
+    text = st.tuned_yaml(P, {"controller.p0": 11.0}, "note")
+    assert "  - override /controller: proposed\n" in text
+    assert "controller:\n  name: sanz2017\n  p0: 11.0\n" in text
 
 
 def test_the_tuned_file_names_the_plant_choice_of_the_hydra_run(monkeypatch):

@@ -391,3 +391,12 @@ def test_command_line_settings_the_uav_never_reads_are_refused():
         with pytest.raises(FpjaxInputError, match=re.escape(words)):
             check_unread_overrides(kind, ["T=3", over])
     check_unread_overrides(kind, ["controller=proposed", "controller.p0=2", "plant.h=0.5"])
+
+
+def test_an_order_the_scheme_fixes_is_unused():
+    """sanz2017 runs its disturbance predictor at r = 0 whatever controller.r says (it ran as
+    if unset); proposed reads it."""
+    fam = uav_family.FAMILY
+    why = fam.unused({}, {"controller.r": 3}, "sanz2017")
+    assert "fixes its disturbance predictor's order at r = 0" in why["controller.r"]
+    assert "controller.r" not in fam.unused({}, {"controller.r": 3}, "proposed")

@@ -133,14 +133,14 @@ def spec_from_cfg(cfg: DictConfig):
                       T=g(ev, "T"), chunk=g(ev, "chunk", 256)),
         dtype=str(cfg.get("dtype", "float64")), name=g(t, "name", "tuned"),
         plots=_plain(cfg.get("plots", True)), carried=carried_presets(kind.family),
-        plant_config=_plant_choice())
+        plant_config=_plant_choice(), controller_config=_plant_choice("controller"))
 
 
-def _plant_choice():
-    """The plant config this run composed (``plant=servo``), for the tuned file; None outside
-    a Hydra run."""
+def _plant_choice(group: str = "plant"):
+    """The config of ``group`` this run composed (``plant=servo``), for the tuned file; None
+    outside a Hydra run."""
     try:
-        choice = HydraConfig.get().runtime.choices.get("plant")
+        choice = HydraConfig.get().runtime.choices.get(group)
     except ValueError:
         return None
     return str(choice) if choice else None

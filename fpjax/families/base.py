@@ -224,10 +224,15 @@ class Family:
             out[DISTURBANCE_KNOB] = (f"controller {name} has no disturbance predictor, so the "
                                      f"choice of one is never read: choose one of {dp}")
         order = dict(structure or {}).get(ORDER_KNOB)
-        if (not obs and order is not None and ORDER_KNOB in self.table
-                and not isinstance(order, bool) and order != self.table[ORDER_KNOB].default):
-            out[ORDER_KNOB] = (f"controller {name} has no disturbance predictor, so its order "
-                               f"is never read: choose one of {dp}")
+        fixed = getattr(schemes.get(scheme), "observer_order", None)
+        if (order is not None and ORDER_KNOB in self.table and not isinstance(order, bool)
+                and order != self.table[ORDER_KNOB].default):
+            if not obs:
+                out[ORDER_KNOB] = (f"controller {name} has no disturbance predictor, so its "
+                                   f"order is never read: choose one of {dp}")
+            elif fixed is not None and order != fixed:
+                out[ORDER_KNOB] = (f"controller {name} fixes its disturbance predictor's order "
+                                   f"at r = {fixed}: choose another scheme to set it")
         rule = dict(structure or {}).get(GAIN_RULE_KNOB)
         if (obs != "sanz" and rule is not None and GAIN_RULE_KNOB in self.table
                 and str(rule) != str(self.table[GAIN_RULE_KNOB].default)):

@@ -156,6 +156,9 @@ class TuneSpec:
     # the plant config the tuned file selects (``override /plant: <it>``): a front-end that
     # picked one (fpjax-tune plant=servo); None: the family's own (Family.plant_config), if any
     plant_config: str | None = None
+    # the controller config it selects, where the scheme was chosen by name inside another one
+    # (fpjax-tune plant=uav controller.name=sanz2017: no config of its own); None: the scheme's
+    controller_config: str | None = None
 
 
 def _log(msg: str) -> None:
@@ -279,10 +282,12 @@ def check_settings(spec: TuneSpec, names: Mapping | None = None) -> dict:
         raise FpjaxInputError(f"{n['name']}={spec.name!r} must be a plain file name, e.g. "
                               f"{n['name']}=tuned")
     s["name"] = name
-    pc = spec.plant_config
-    if pc is not None and (not isinstance(pc, str) or not pc or "/" in pc or pc.startswith(".")):
-        raise FpjaxInputError(f"plant_config={pc!r} must be None or a plant config's name, "
-                              "e.g. plant_config='servo'")
+    for field, eg in (("plant_config", "servo"), ("controller_config", "proposed")):
+        pc = getattr(spec, field)
+        if pc is not None and (not isinstance(pc, str) or not pc or "/" in pc
+                               or pc.startswith(".")):
+            raise FpjaxInputError(f"{field}={pc!r} must be None or a config's name, e.g. "
+                                  f"{field}={eg!r}")
     blk = spec.block
     if str(blk) != "auto":
         blk = _int(n, "block", blk, 0, " or auto", eg="auto")
@@ -621,7 +626,8 @@ def prepare(spec: TuneSpec, names: Mapping | None = None) -> dict:
                 base=base, specs=specs, ranges=ranges, sampler=sampler, lo=lo, hi=hi,
                 system=system, block=block, train_base=train_base, init_vals=init_vals,
                 make_batch=make_batch, eval=ev, names=n,
-                plant_config=spec.plant_config or family.plant_config)
+                plant_config=spec.plant_config or family.plant_config,
+                controller_config=spec.controller_config)
 
 
 def _problem(P):
@@ -826,13 +832,16 @@ def tuned_yaml(P, values: Mapping, note: str) -> str:
     ctl.setdefault("r", int(s["controller.r"]))
     ctl.setdefault("gain_rule", str(s["controller.gain_rule"]))
     ctl.setdefault("disturbance", str(s["controller.disturbance"]))
+    cc = P.get("controller_config") or P["scheme"]
+    if path is None and cc != P["scheme"]:  # chosen by name inside another scheme's config
+        nested["controller"] = ctl = {"name": P["scheme"], **ctl}
     body = yaml.dump(nested, default_flow_style=False, allow_unicode=True, sort_keys=False)
     est = str(s.get("estimator.name", "none"))  # an estimator travels with its tuned gains
     extra = f"\n  - override /estimator: {est}" if est != "none" else ""
     plant = P.get("plant_config", P["family"].plant_config)
     if plant:
         extra = f"\n  - override /plant: {plant}" + extra
-    head = "" if path is not None else f"\n  - override /controller: {P['scheme']}"
+    head = "" if path is not None else f"\n  - override /controller: {cc}"
     defaults = head + extra
     return (f"# @package _global_\n# {note}\n# use: fpjax-sim --config-dir <this run dir> "
             f"+tuned=<name>   (also fpjax-sweep)\n"
