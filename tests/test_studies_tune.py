@@ -250,7 +250,8 @@ def test_state_space_tuned_file_names_its_plant_and_runs_in_fpjax_sim(tmp_path, 
     from fpjax.cli import sim as sim_cli
     from fpjax.cli import tune as cli_tune
 
-    monkeypatch.setattr(cli_tune, "_plant_choice", lambda: "servo")  # as in a Hydra run
+    monkeypatch.setattr(cli_tune, "_plant_choice",  # as in a Hydra run
+                        lambda group="plant": "servo" if group == "plant" else None)
     small = ["plant=servo", "T=0.6", "tune.steps=1", "tune.batch=2", "eval.n=2",
              "tune.log_every=0", "plots=false"]
     assert np.isfinite(cli_tune.run_cfg(_compose(small), tmp_path))
