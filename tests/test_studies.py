@@ -218,6 +218,14 @@ def test_an_override_of_a_swept_knob_is_refused():
     check_override_conflicts(["controller.h_ratio"], ["plant.h=0.7", "sweep.samples=3"])  # fine
 
 
+def test_a_drawn_estimator_gain_out_of_range_is_named_by_its_axis():
+    st_ = {"dt": 0.01, "h_max": 2.0, "controller.r": 1, "estimator.name": "supertwisting"}
+    with pytest.raises(FpjaxInputError, match=r"estimator.k1=-\S+ .*must be >= 0 .*\(from sweep "
+                                              r"axis estimator.k1, in axes"):
+        plan_sweep(spec(structure=st_, axes={"estimator.k1": ["normal", 3.0, 5.0]}, samples=8),
+                   log=None)
+
+
 def test_a_value_a_ratio_axis_replaces_is_refused_from_python():
     with pytest.raises(FpjaxInputError, match=r"controller.h=0.7 is replaced by the axis "
                                               r"controller.h_ratio of axes"):

@@ -375,7 +375,16 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
         varying=bool(structure.get("plant.delay.varying", False)),
         estimator=str(structure.get("estimator.name", "none")) != "none",
         key=n["block"]) if blocks else 0
-    fam.check_params(params, structure, scheme, batched=True)
+    try:
+        fam.check_params(params, structure, scheme, batched=True)
+    except FpjaxInputError as err:  # the params' own checks (e.g. an estimator's gains): a
+        hit = [a.name for a in axes  # value that came from an axis is named by it
+               if re.search(rf"(^|\W){re.escape(sw.DERIVED.get(a.name, (a.name,))[0])}\b",
+                            str(err))]
+        if not hit:
+            raise
+        raise FpjaxInputError(f"{err} (from sweep axis {hit[0]}, in {n['axes']}: change the "
+                              "values of that axis)") from None
     rep = st["report"]
     outs = tuple(fam.output_names)
     metric_cols = [m for m in METRICS if m in ("t_diverge", "effort", "growth_rate",
