@@ -210,7 +210,10 @@ class Family:
         false: at any value) that the loop of ``scheme`` never reads, each with the reason and
         the fix: the observer pole ``controller.p0`` without the linear disturbance predictor
         (a scheme without one, or ``controller.disturbance=finite_time``), the finite-time
-        predictor's gains without that predictor."""
+        predictor's gains without that predictor, the predictor's order (structure) without a
+        predictor or where the scheme fixes it, the linear observer's gain rule without that
+        observer, an estimator gain the chosen estimator (or none) does not read, and a rule's
+        rate (:attr:`rule_knobs`) beside every knob it would set."""
         from fpjax import schemes
         from fpjax.knobs import is_default
 
