@@ -548,7 +548,7 @@ def line_plots(jobs: Sequence[Job], metric: str, path: Path) -> None:
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True)
     ax0 = jobs[0].grid_axes[0]
     for i, job in enumerate(jobs):
-        if [a["name"] for a in job.grid_axes] != [a["name"] for a in (ax0,)]:
+        if [a["name"] for a in job.grid_axes] != [ax0["name"]]:
             continue  # a job beside it with another grid (or none): not on this axis
         vals, med, fail = _grid_values(job, metric)
         x = vals[0]

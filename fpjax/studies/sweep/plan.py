@@ -326,8 +326,8 @@ def plan_sweep(spec: SweepSpec, *, names: Mapping | None = None, log=_log) -> di
     if st["samples"] > 0 and all(a.is_grid for a in axes) and not varying:
         # (with a time-varying delay each draw has its own jitter and walk)
         raise FpjaxInputError(
-            f"{n['samples']}={st['samples']} draws nothing: no axis is a distribution (uniform, "
-            f"normal, truncnormal, loguniform), so the {st['samples']} draws of each grid point "
+            f"{n['samples']}={st['samples']} draws nothing: no axis is a distribution "
+            f"({', '.join(sw.MC_KINDS)}), so the {st['samples']} draws of each grid point "
             f"would be the same scenario: set {n['samples']}=0, or make an axis a distribution")
     dsg = sw.design(axes, st["samples"], st["seed"], key=n["samples"])
     follow = {}
