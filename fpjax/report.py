@@ -347,7 +347,8 @@ def growth_maps(jobs: Sequence[Job], path: Path, *, overlay=None) -> list[str]:
     def boundary(ax, vals, worst, color, label, undetermined):
         # no boundary through cells whose σ is not resolved (masked: contoured around)
         known = np.where(undetermined, np.nan, worst)
-        if np.nanmin(known) < 0 < np.nanmax(known) and min(worst.shape) > 1:
+        if (np.any(np.isfinite(known)) and np.nanmin(known) < 0 < np.nanmax(known)
+                and min(worst.shape) > 1):
             ax.contour(vals[0], vals[1],
                        np.ma.masked_array(np.nan_to_num(worst.T, nan=lim),
                                           mask=np.asarray(undetermined).T),
