@@ -941,12 +941,14 @@ def build_report(dirs: Sequence[Path], out: Path, *, fmt: str | None = None,
         md += ["## Maps", "", f"No heat-map and no σ map: the grid has {n_grid} axes, and maps "
                "are drawn over two (every cell is a row of `results.csv`; "
                "`fpjax.studies.load(dir, as_=\"xarray\")` slices it).", ""]
-    if overlay and n_grid != 2:  # overlays draw on a grid's maps of two axes
-        why = (f"overlay {overlay} not drawn: it is drawn on the maps of a grid of two axes; "
-               f"this study's grid has {n_grid}")
-        md += [f"- {why}", ""]
-        if log is not None:
-            log(why)
+    for what, given in (("overlay", overlay), ("marks", marks)):
+        if given and n_grid != 2:  # both draw on a grid's maps of two axes
+            why = (f"{what} {given if what == 'overlay' else len(given)} not drawn: "
+                   f"{'it is' if what == 'overlay' else 'they are'} drawn on the maps of a "
+                   f"grid of two axes; this study's grid has {n_grid}")
+            md += [f"- {why}", ""]
+            if log is not None:
+                log(why)
     if j0.manifest["samples"] > 1 or n_grid == 0:
         p = out / "cdf.png"
         cdfs(jobs, p)

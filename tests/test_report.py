@@ -88,6 +88,11 @@ def test_a_job_without_the_first_jobs_grid_axis_is_left_out_of_the_lines_and_sai
     text = path.read_text()
     assert (tmp_path / "H" / "lines.png").stat().st_size > 10_000
     assert "Not in this figure (not swept along plant.h): lechappe (b)." in text
+    said = []  # marks on a grid of one axis: said (they were dropped without a word)
+    report.build_report([tmp_path / "H" / "a"], tmp_path / "mk", marks=[{"x": 1.0, "y": 0.1}],
+                        log=said.append)
+    assert said == ["marks 1 not drawn: they are drawn on the maps of a grid of two axes; this "
+                    "study's grid has 1"]
     # what is not a result to map or rank: a swept setting, one that follows it, a metric no
     # scenario has (no σ measured at T = 0.5 s), a name that is none
     for metric, words in (("plant.h", "is a swept setting"), ("controller.h", "is a swept"),
