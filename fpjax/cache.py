@@ -123,9 +123,13 @@ def _root(cache_dir) -> Path | None:
 
 
 def _probe(path: Path) -> str | None:
-    """None when ``path`` can be created and written (a small file goes in and out), else why."""
+    """None when ``path`` can be created and written (a small file goes in and out), else why.
+    The directories it creates are remembered, so that switching away before anything was
+    written leaves none of them behind (:func:`_drop_unused`)."""
     try:
+        new = [p for p in (path, *path.parents) if not p.exists()]
         path.mkdir(parents=True, exist_ok=True)
+        _state.setdefault("created", []).extend(new)  # deepest first
         fd, name = tempfile.mkstemp(prefix=".probe-", dir=path)
         try:
             with os.fdopen(fd, "wb") as f:
@@ -137,6 +141,17 @@ def _probe(path: Path) -> str | None:
     except OSError as err:
         return f"{type(err).__name__}: {err}"
     return None
+
+
+def _drop_unused() -> None:
+    """Remove the directories this process created for a cache it is switching away from,
+    while they are still empty (``import fpjax`` makes the default one before a CLI's
+    ``cache_dir=off`` is read)."""
+    for p in _state.pop("created", []):
+        try:
+            p.rmdir()  # only when empty; the deepest first
+        except OSError:
+            break
 
 
 def _max_bytes() -> int:
@@ -212,9 +227,12 @@ def configure(cache_dir=None) -> Path | None:
     root = _root(cache_dir)
     if root is None:
         _jax_off()
+        _drop_unused()
         _state.update(dir=None, reason="turned off")
         return None
     path = root / version_key()
+    if _state["dir"] != str(path):
+        _drop_unused()
     why = _probe(path)
     if why is not None:
         _jax_off()

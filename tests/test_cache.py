@@ -289,3 +289,18 @@ def test_switching_the_cache_prints_no_info_line(caplog, tmp_path, restore_cache
         cache.configure(False)
         cache.configure(tmp_path / "c")
     assert not [r for r in caplog.records if "Resetting cache" in r.getMessage()]
+
+
+def test_turning_the_cache_off_leaves_no_directory_the_import_made(tmp_path):
+    """`import fpjax` opens the default cache before a CLI reads its cache_dir=off: switching
+    away before anything is written removes the directories it created (and only those)."""
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    for k in ("FPJAX_CACHE_DIR", "FPJAX_CACHE", "JAX_COMPILATION_CACHE_DIR"):
+        env.pop(k, None)
+    code = ("import os, fpjax; d = fpjax.cache.info()['dir']; assert os.path.isdir(d), d; "
+            "fpjax.cache.configure(False); print(os.path.exists(d))")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       cwd=tmp_path, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip() == "False" and not (tmp_path / "xdg").exists()
+    assert tmp_path.is_dir()  # what existed before stays
