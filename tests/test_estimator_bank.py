@@ -119,7 +119,7 @@ def test_constant_input_holds_and_says_it_had_no_excitation(bank):
     information never leaves a line, ĥ holds its initial value and the metric says the whole
     tail had no excitation."""
     u_eq = -A * 700.0 / B
-    m, t, h, hh = bank.run(**{"reference.amp": 0.0, "plant.x0": 700.0,
+    m, t, h, hh = bank.run(**{"reference.amp": 0.0, "reference.omega": 0.0, "plant.x0": 700.0,
                               "plant.u_hist": u_eq, "plant.delay.levels": [0.6]})
     assert not bool(np.ravel(m.diverged)[0])
     np.testing.assert_array_equal(hh, np.full_like(hh, 0.4))

@@ -80,7 +80,7 @@ def test_bank_holds_on_a_constant_input_and_says_it_had_no_excitation(servo):
     """The servo at rest on a zero reference: the input stays 0, ĥ holds its initial value and
     the whole tail is marked unexcited."""
     m, t, hh = servo(**{"reference.levels": [0.0], "reference.times": [],
-                        "reference.amp": 0.0})
+                        "reference.amp": 0.0, "reference.omega": 0.0})  # (no sine at all)
     assert not bool(np.ravel(m.diverged)[0])
     np.testing.assert_array_equal(hh, np.full_like(hh, H0))
     assert float(np.ravel(m.unexcited_tail)[0]) == 1.0

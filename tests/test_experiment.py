@@ -86,19 +86,25 @@ def test_cli_carries_the_config_files_pole_not_the_command_lines():
 
     fam = families.get("scalar")
     dist = "controller.disturbance"  # the disturbance predictor's choice is carried alike,
-    r = "controller.r"  # and its order
-    assert carried_presets(fam, ["controller=pi", "study=classics"]) == ("controller.p0", dist, r)
-    assert carried_presets(fam, ["controller=pi", "controller.p0=3"]) == (dist, r)
-    assert carried_presets(fam, ["controller=pi", "++controller.p0=3"]) == (dist, r)
-    assert carried_presets(fam, ["controller=pi"], swept=["controller.p0"]) == (dist, r)
-    assert carried_presets(fam, ["controller=pi", f"{dist}=finite_time"]) == ("controller.p0", r)
-    assert carried_presets(fam, ["controller=pi", "controller.r=3"]) == ("controller.p0", dist)
+    r = "controller.r"  # its order, and the sine's frequency and phase
+    sine = ("reference.omega", "reference.phase")
+    assert carried_presets(fam, ["controller=pi", "study=classics"]) == (
+        "controller.p0", dist, r, *sine)
+    assert carried_presets(fam, ["controller=pi", "controller.p0=3"]) == (dist, r, *sine)
+    assert carried_presets(fam, ["controller=pi", "++controller.p0=3"]) == (dist, r, *sine)
+    assert carried_presets(fam, ["controller=pi"], swept=["controller.p0"]) == (dist, r, *sine)
+    assert carried_presets(fam, ["controller=pi", f"{dist}=finite_time"]) == (
+        "controller.p0", r, *sine)
+    assert carried_presets(fam, ["controller=pi", "controller.r=3"]) == (
+        "controller.p0", dist, *sine)
+    assert carried_presets(fam, ["reference.omega=0.5"]) == ("controller.p0", dist, r,
+                                                            "reference.phase")
     # one job of `-m controller=pi,du,proposed controller.p0=1`: the pole is for the whole run
     assert carried_presets(fam, ["controller=pi", "controller.p0=1"],
-                           multirun=True) == ("controller.p0", dist, r)
+                           multirun=True) == ("controller.p0", dist, r, *sine)
     assert carried_presets(fam, ["controller=pi", "controller.p0=1"], swept=["controller.p0"],
-                           multirun=True) == (dist, r)
-    assert carried_presets(fam, ["controller.p0=1"], multirun=True) == (dist, r)
+                           multirun=True) == (dist, r, *sine)
+    assert carried_presets(fam, ["controller.p0=1"], multirun=True) == (dist, r, *sine)
 
 
 def test_a_study_file_pole_passes_for_every_controller_of_its_multirun(monkeypatch):

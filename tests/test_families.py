@@ -202,3 +202,18 @@ def test_make_batch_refuses_columns_of_other_shapes_naming_them():
         fam.make_batch({**c, "plant.b": np.full(7, 812.7)})
     with pytest.raises(FpjaxInputError, match=r"column plant.h has shape \(10, 2\): a scalar"):
         fam.make_batch({**c, "plant.h": np.ones((10, 2))})
+
+
+def test_a_sine_setting_without_a_sine_is_refused():
+    """reference.omega or reference.phase with reference.amp = 0 (no sine at all) ran as if
+    unset; a config file's sine carries them for a steps reference (the CLI passes them as
+    carried unless the command line sets them)."""
+    fam = families.get("scalar")
+    V = {"plant.a": -1 / 1.1, "plant.b": 894 / 1.1, "plant.h": 1.0,
+         "reference.levels": [700.0], "reference.amp": 0.0}
+    for k in ("reference.omega", "reference.phase"):
+        with pytest.raises(FpjaxInputError, match=rf"{k}=0.5 has no effect: the reference's "
+                                                  r"sine has amplitude reference.amp = 0"):
+            fam.make("lechappe", {**V, k: 0.5})
+        fam.check_used({**V, k: 0.5}, fam.structure({}), ["lechappe"], carried=(k,))
+    fam.make("lechappe", {**V, "reference.amp": 100.0, "reference.omega": 0.5})

@@ -76,6 +76,8 @@ DISTURBANCE_KNOB = "controller.disturbance"
 # only by schemes that have one (the rule only by the linear one)
 ORDER_KNOB = "controller.r"
 GAIN_RULE_KNOB = "controller.gain_rule"
+# the sine's frequency and phase: read only where its amplitude is not 0
+SINE_KNOBS = ("reference.omega", "reference.phase")
 
 # the largest delay buffer (in steps) a loop may be built with: 2^24 float64 entries per
 # buffer row already take 128 MiB per scenario
@@ -153,7 +155,7 @@ class Family:
     # multirun over controllers): a front-end
     # passes them as ``carried`` to :meth:`check_used` unless the user set them (on its command
     # line) or swept them; the library refuses them like any other unused setting
-    preset_knobs: tuple = (P0_KNOB, DISTURBANCE_KNOB, ORDER_KNOB)
+    preset_knobs: tuple = (P0_KNOB, DISTURBANCE_KNOB, ORDER_KNOB, *SINE_KNOBS)
     # what an experiment of this family runs and writes (fpjax.studies.experiment):
     # "replace": a variant without schemes targets the observer-based schemes and replaces
     # their base run; "extend": it targets every compared scheme, after its base run
@@ -261,6 +263,13 @@ class Family:
                           f"does ({', '.join('estimator=' + o for o in owners)})" if reads else
                           "no online delay estimator runs (estimator=none), so no estimator "
                           "gain is read: choose one, e.g. estimator=gradient")
+        amp = values.get("reference.amp")
+        if amp is not None and not np.any(np.asarray(amp, float) != 0):  # no sine at all
+            for k in SINE_KNOBS:
+                if (k in values and k in self.table
+                        and not (set_only and is_default(self.table[k], values[k]))):
+                    out[k] = ("the reference's sine has amplitude reference.amp = 0: set "
+                              "reference.amp to the sine's amplitude")
         for rate, (sets, what) in dict(self.rule_knobs).items():
             if (rate in values and rate in self.table
                     and not (set_only and is_default(self.table[rate], values[rate]))
