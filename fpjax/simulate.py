@@ -278,12 +278,12 @@ def simulate(system: ClosedLoop, params: Params, T: float, *, record_every: int 
 def _delays(params):
     """The true and model delays of concrete params (the plant's ``h``, the model's ``h`` or
     ``h_model``), or None under a trace or where the params hold none."""
-    leaves = [getattr(getattr(params, "plant", None), "h", None),
-              getattr(getattr(params, "model", None), "h", None),
-              getattr(params, "h_model", None)]
-    hs = [np.ravel(np.asarray(v, float)) for v in leaves
-          if v is not None and not isinstance(v, jax.core.Tracer)]
-    return np.concatenate(hs) if hs and len(hs) == sum(v is not None for v in leaves) else None
+    leaves = [v for v in (getattr(getattr(params, "plant", None), "h", None),
+                          getattr(getattr(params, "model", None), "h", None),
+                          getattr(params, "h_model", None)) if v is not None]
+    if not leaves or any(isinstance(v, jax.core.Tracer) for v in leaves):
+        return None
+    return np.concatenate([np.ravel(np.asarray(v, float)) for v in leaves])
 
 
 def _twin_mode(system) -> bool:

@@ -188,6 +188,11 @@ def _leaves(node, prefix: str):
             yield path
 
 
+def override_key(override) -> str:
+    """The setting a command-line override names (``+controller.p0=3`` -> ``controller.p0``)."""
+    return str(override).partition("=")[0].lstrip("+~")
+
+
 def command_line_overrides() -> list | None:
     """The command line's overrides of the running Hydra app (``None`` for a config composed
     without a Hydra run: tests, notebooks)."""
@@ -221,7 +226,7 @@ def carried_presets(family, overrides=None, swept=(), multirun=None) -> tuple:
     overrides = command_line_overrides() if overrides is None else overrides
     if overrides is None:
         overrides = []
-    keys = {str(o).partition("=")[0].lstrip("+~") for o in overrides}
+    keys = {override_key(o) for o in overrides}
     multirun = _multirun_job() if multirun is None else multirun
     given = set() if (multirun and "controller" in keys) else keys
     return tuple(k for k in getattr(family, "preset_knobs", ())
@@ -271,7 +276,7 @@ def check_unread_overrides(kind: "ConfigKind", overrides) -> None:
     outside a Hydra run: nothing to check)."""
     known = set(kind.table.names) | set(META_KEYS)
     for o in overrides or []:
-        key = str(o).partition("=")[0].lstrip("+~")
+        key = override_key(o)
         group = key.split(".", 1)[0]
         if group not in _OPTIONAL_GROUPS or group in kind.family.config_groups:
             continue

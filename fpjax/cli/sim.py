@@ -24,7 +24,8 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from fpjax.cli.common import (carried_presets, check_run, command_line_overrides, fail,
-                              plant_kind, remove_if_empty, scheme_of, start_job, to_plain)
+                              override_key, plant_kind, remove_if_empty, scheme_of, start_job,
+                              to_plain)
 from fpjax.cli.paths import config_dir
 from fpjax.validate import FpjaxInputError
 
@@ -130,7 +131,7 @@ def check_variant_overrides(cfg: DictConfig, overrides) -> None:
     (``controller=``, ``plant=``) is not such a setting."""
     variants = list(cfg.get("variants", None) or [])
     for o in overrides or []:
-        key = str(o).partition("=")[0].lstrip("+~")
+        key = override_key(o)
         if key.startswith("hydra.") or key in ("controller", "plant") or "." not in key \
                 and key != "estimator":
             continue
